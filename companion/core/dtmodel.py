@@ -1,0 +1,195 @@
+"""Discrete-time models x(k+1) = phi(x(k), u(k)) with the linearisation of eq. (13).
+
+Two kinds share one interface (:class:`DTModel`):
+
+* :class:`NeuralDTModel`: the single-hidden-layer tanh network of eq. (11)/(12),
+  ``x+ = A_bar x + W_o tanh(W_chi chi + W_u u + b) + c`` with chi = (psi, u, v, w, r).
+* :class:`RK4DTModel`: classical RK4 on the continuous model, the baseline of Table 2.
+
+``u`` is always the combined input tau + d [N, N, N, N m].
+
+Yaw continuity: A_bar carries psi forward (A_bar[3, 3] = 1, so the network models the yaw
+increment, not psi itself), and the network's psi *input* is wrapped to [-pi, pi), the range it was
+trained on. The prediction therefore stays on the branch of x(k)'s psi across any number of turns,
+and since wrapping is locally the identity the Jacobians are unaffected.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from companion.core.dynamics import Dynamics
+from companion.core.integrators import rk4_step, substeps
+
+NX, NU, NCHI = 8, 4, 5
+
+
+class DTModel(Protocol):
+    """What the SQP needs of a discrete-time model."""
+
+    T: float
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """x(k+1) for x (..., 8), u (..., 4)."""
+
+    def rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """States (N+1, 8) from x0 under inputs U (N, 4)."""
+
+    def linearize(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A (N, 8, 8), B (N, 8, 4), h (N, 8) of eq. (13) along states X (N, 8) and inputs U (N, 4)."""
+
+
+@dataclass(frozen=True)
+class NeuralDTModel:
+    """Runtime (numpy) evaluation of the network of eq. (12).
+
+    Attributes:
+        T: sampling period [s].
+        A_bar: linear part (8, 8), acting on the state.
+        W_chi: hidden weights for chi = (psi, u, v, w, r), (eta, 5).
+        W_u: hidden weights for the combined input, (eta, 4).
+        b: hidden bias (eta,).
+        W_o: output weights (8, eta).
+        c: output bias (8,), beside eq. (11) (zero if unused).
+    """
+
+    T: float
+    A_bar: np.ndarray
+    W_chi: np.ndarray
+    W_u: np.ndarray
+    b: np.ndarray
+    W_o: np.ndarray
+    c: np.ndarray
+    _W_in: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        eta = self.b.shape[0]
+        shapes = {
+            "A_bar": (self.A_bar, (NX, NX)),
+            "W_chi": (self.W_chi, (eta, NCHI)),
+            "W_u": (self.W_u, (eta, NU)),
+            "W_o": (self.W_o, (NX, eta)),
+            "c": (self.c, (NX,)),
+        }
+        for name, (arr, shape) in shapes.items():
+            if arr.shape != shape:
+                raise ValueError(f"{name} has shape {arr.shape}, expected {shape}")
+        for name in ("A_bar", "W_chi", "W_u", "b", "W_o", "c"):
+            arr = np.ascontiguousarray(getattr(self, name), dtype=float)
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"{name} contains non-finite values")
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+        # One matrix for the hidden layer acting on [chi, u]: a single matmul per evaluation.
+        w_in = np.hstack([self.W_chi, self.W_u])
+        w_in.setflags(write=False)
+        object.__setattr__(self, "_W_in", w_in)
+
+    @property
+    def hidden(self) -> int:
+        return int(self.b.shape[0])
+
+    def _pre(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """z = W_chi chi + W_u u + b with psi wrapped to [-pi, pi)."""
+        inp = np.concatenate([x[..., 3:8], u], axis=-1)
+        inp[..., 0] = (inp[..., 0] + np.pi) % (2.0 * np.pi) - np.pi
+        return inp @ self._W_in.T + self.b
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        return x @ self.A_bar.T + np.tanh(self._pre(x, u)) @ self.W_o.T + self.c
+
+    def rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+        U = np.asarray(U, dtype=float)
+        X = np.empty((U.shape[0] + 1, NX))
+        X[0] = x0
+        a_t, w_o_t, w_chi_t, w_u_t = self.A_bar.T, self.W_o.T, self.W_chi.T, self.W_u.T
+        # The input part of z for the whole horizon in one call; the recursion only adds chi.
+        zu = U @ w_u_t + self.b
+        two_pi = 2.0 * np.pi
+        for k in range(U.shape[0]):
+            chi = X[k, 3:8].copy()
+            chi[0] = (chi[0] + np.pi) % two_pi - np.pi
+            X[k + 1] = X[k] @ a_t + np.tanh(chi @ w_chi_t + zu[k]) @ w_o_t + self.c
+        return X
+
+    def linearize(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        X = np.asarray(X, dtype=float)
+        U = np.asarray(U, dtype=float)
+        z = self._pre(X, U)
+        phi = np.tanh(z)
+        dphi = 1.0 - phi * phi  # (N, eta)
+        wo_d = self.W_o[None, :, :] * dphi[:, None, :]  # W_o diag(phi'(z)), (N, 8, eta)
+        B = wo_d @ self.W_u  # (N, 8, 4)
+        A = np.broadcast_to(self.A_bar, (X.shape[0], NX, NX)).copy()
+        A[:, :, 3:8] += wo_d @ self.W_chi
+        # h = W_o phi(z) + c - (A - A_bar) x - B u   (eq. 13, with the output bias c)
+        dA_x = np.einsum("nij,nj->ni", A[:, :, 3:8] - self.A_bar[:, 3:8], X[:, 3:8])
+        h = phi @ self.W_o.T + self.c - dA_x - np.einsum("nij,nj->ni", B, U)
+        return A, B, h
+
+
+class RK4DTModel:
+    """x(k+1) by RK4 on eq. (3) with ``n`` equal substeps over ``T`` (Table 2 baseline).
+
+    Jacobians of the step are computed by the chain rule through the RK4 stages.
+    """
+
+    def __init__(self, dynamics: Dynamics, T: float, h: float) -> None:
+        self.dynamics = dynamics
+        self.T = float(T)
+        self.n = substeps(T, h)
+        self.h = self.T / self.n
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        for _ in range(self.n):
+            x = rk4_step(self.dynamics, x, u, self.h)
+        return x
+
+    def rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+        U = np.asarray(U, dtype=float)
+        X = np.empty((U.shape[0] + 1, NX))
+        X[0] = x0
+        for k in range(U.shape[0]):
+            X[k + 1] = self.step(X[k], U[k])
+        return X
+
+    def _step_jac(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        f, h = self.dynamics, self.h
+        ax, bx = np.eye(NX), np.zeros((NX, NU))
+        for _ in range(self.n):
+            x1 = x
+            k1 = f(x1, u)
+            a1, b1 = f.jacobian(x1, u)
+            x2 = x + 0.5 * h * k1
+            k2 = f(x2, u)
+            a2, b2 = f.jacobian(x2, u)
+            d2x, d2u = a2 @ (np.eye(NX) + 0.5 * h * a1), a2 @ (0.5 * h * b1) + b2
+            x3 = x + 0.5 * h * k2
+            k3 = f(x3, u)
+            a3, b3 = f.jacobian(x3, u)
+            d3x, d3u = a3 @ (np.eye(NX) + 0.5 * h * d2x), a3 @ (0.5 * h * d2u) + b3
+            x4 = x + h * k3
+            k4 = f(x4, u)
+            a4, b4 = f.jacobian(x4, u)
+            d4x, d4u = a4 @ (np.eye(NX) + h * d3x), a4 @ (h * d3u) + b4
+            sx = np.eye(NX) + (h / 6.0) * (a1 + 2 * d2x + 2 * d3x + d4x)
+            su = (h / 6.0) * (b1 + 2 * d2u + 2 * d3u + d4u)
+            x = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+            bx = sx @ bx + su
+            ax = sx @ ax
+        return x, ax, bx
+
+    def linearize(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n = X.shape[0]
+        A, B, hv = np.empty((n, NX, NX)), np.empty((n, NX, NU)), np.empty((n, NX))
+        for k in range(n):
+            xn, A[k], B[k] = self._step_jac(X[k], U[k])
+            hv[k] = xn - A[k] @ X[k] - B[k] @ U[k]
+        return A, B, hv

@@ -1,0 +1,1 @@
+"""Training of the neural DT models (torch lives here and only here)."""

@@ -1,0 +1,181 @@
+"""``companion train``: generate data, fit, evaluate on the held-out set, write the model file."""
+
+from __future__ import annotations
+
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion import __version__
+from companion.config import CONFIG_DIR, load_vehicle, read_toml
+from companion.core.integrators import AccurateSettings
+from companion.core.schema import Section
+from companion.models_io import MODELS_DIR, save_model
+from companion.training.data import Dataset, SamplingBox, generate
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """One ``[models.NAME]`` table of ``training.toml``."""
+
+    name: str
+    T: float
+    hidden: int
+    train_samples: int
+    test_samples: int
+    data_seed: int
+    init_seed: int
+    adam_steps: int
+    lm_iterations: int
+    restarts: int
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    disturbance_bound: tuple[float, ...]
+    margin: float
+    accurate: AccurateSettings
+    models: dict[str, ModelSpec]
+
+
+def load_training_config(path: str | Path | None = None) -> TrainingConfig:
+    path = Path(path) if path is not None else CONFIG_DIR / "training.toml"
+    root = Section(read_toml(path), str(path))
+    data = root.section("data")
+    bound = data.vector("disturbance_bound", 4, nonnegative=True)
+    margin = data.number("margin", minimum=1.0)
+    accurate = AccurateSettings(
+        data.string("integrator", choices=("RK45", "DOP853", "Radau", "LSODA")),
+        data.number("rtol", positive=True),
+        data.number("atol", positive=True),
+    )
+    data.done()
+    models_sec = root.section("models")
+    models = {}
+    for name in list(models_sec._data):  # noqa: SLF001 - iterate the tables present
+        m = models_sec.section(name)
+        models[name] = ModelSpec(
+            name=name,
+            T=m.number("T", positive=True),
+            hidden=m.integer("hidden", minimum=1),
+            train_samples=m.integer("train_samples", minimum=10),
+            test_samples=m.integer("test_samples", minimum=10),
+            data_seed=m.integer("data_seed", minimum=0),
+            init_seed=m.integer("init_seed", minimum=0),
+            adam_steps=m.integer("adam_steps", minimum=0),
+            lm_iterations=m.integer("lm_iterations", minimum=0),
+            restarts=m.integer("restarts", minimum=1),
+        )
+        m.done()
+    models_sec.done()
+    root.done()
+    return TrainingConfig(bound, margin, accurate, models)
+
+
+def _versions() -> dict[str, str]:
+    import scipy
+    import torch
+
+    return {
+        "companion": __version__,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "torch": torch.__version__,
+    }
+
+
+def _dataset(params, box, n, T, seed, accurate, label: str, quiet: bool) -> Dataset:
+    from tqdm import tqdm
+
+    with tqdm(total=n, desc=f"{label}: integrating", unit="sample", disable=quiet, file=sys.stderr) as bar:
+        return generate(params, box, n, T, seed, accurate, progress=bar.update)
+
+
+def save_dataset(path: Path, ds: Dataset, seed: int) -> None:
+    np.savez_compressed(path, x=ds.x, tau=ds.tau, x_next=ds.x_next, T=ds.T, seed=seed)
+
+
+def load_dataset(path: str | Path) -> Dataset:
+    with np.load(path) as f:
+        return Dataset(f["x"], f["tau"], f["x_next"], float(f["T"]))
+
+
+def train(
+    name: str,
+    config_path: str | Path | None = None,
+    vehicle_path: str | Path | None = None,
+    out_dir: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+    quiet: bool = False,
+    time_limit_s: float = float("inf"),
+) -> dict[str, Any]:
+    """Regenerate model ``name``; returns the summary that was also stored in the file."""
+    from tqdm import tqdm
+
+    from companion.training.train import TrainSettings, fit
+
+    cfg = load_training_config(config_path)
+    if name not in cfg.models:
+        raise KeyError(f"no model {name!r} in the training config; known: {', '.join(sorted(cfg.models))}")
+    spec = cfg.models[name]
+    if overrides:
+        spec = ModelSpec(**{**spec.__dict__, **overrides})
+    params = load_vehicle(vehicle_path)
+    box = SamplingBox.for_vehicle(params, cfg.disturbance_bound, cfg.margin)
+    out = Path(out_dir) if out_dir is not None else MODELS_DIR
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    train_ds = _dataset(params, box, spec.train_samples, spec.T, spec.data_seed, cfg.accurate, f"{name} train", quiet)
+    test_seed = spec.data_seed + 1000
+    test_ds = _dataset(params, box, spec.test_samples, spec.T, test_seed, cfg.accurate, f"{name} test", quiet)
+    in_scale = np.array([box.psi, *box.velocity, *box.tau])
+    settings = TrainSettings(
+        hidden=spec.hidden,
+        seed=spec.init_seed,
+        adam_steps=spec.adam_steps,
+        lm_iterations=spec.lm_iterations,
+        restarts=spec.restarts,
+        time_limit_s=time_limit_s,
+    )
+    total = spec.restarts * spec.adam_steps + spec.lm_iterations
+    with tqdm(total=total, desc=f"{name} fit", unit="it", disable=quiet, file=sys.stderr) as bar:
+        last = {"stage": "", "it": 0}
+
+        def progress(stage: str, it: int, mse: float) -> None:
+            if stage != last["stage"]:
+                last.update(stage=stage, it=0)
+            bar.update(max(0, it - last["it"]))
+            last["it"] = it
+            bar.set_postfix_str(f"{stage} mse={mse:.2e}")
+
+        result = fit(train_ds.x, train_ds.tau, train_ds.x_next, spec.T, in_scale, settings, progress)
+    pred = result.model.step(test_ds.x, test_ds.tau)
+    per_output = np.mean((pred - test_ds.x_next) ** 2, axis=0)
+    meta = {
+        "T": spec.T,
+        "hidden": spec.hidden,
+        "test_mse": float(per_output.mean()),
+        "test_mse_per_output": per_output.tolist(),
+        "train_mse": result.train_mse,
+        "samples": {"train": spec.train_samples, "test": spec.test_samples},
+        "seeds": {"data": spec.data_seed, "test_data": test_seed, "init": spec.init_seed},
+        "ranges": {**box.as_dict(), "disturbance_bound": list(cfg.disturbance_bound), "margin": cfg.margin},
+        "accurate": {"method": cfg.accurate.method, "rtol": cfg.accurate.rtol, "atol": cfg.accurate.atol},
+        "optimiser": {
+            "adam_steps": spec.adam_steps,
+            "lm_iterations": spec.lm_iterations,
+            "restarts": spec.restarts,
+            "fit_seconds": result.seconds,
+        },
+        "versions": _versions(),
+        "wall_s": time.perf_counter() - t0,
+    }
+    save_model(out / f"{name}.json", result.model, name, meta)
+    save_dataset(out / f"{name}.test.npz", test_ds, test_seed)
+    return {"name": name, "path": str(out / f"{name}.json"), **meta}

@@ -1,0 +1,1 @@
+"""Software-in-the-loop AUV simulator: plant, disturbances, faults and its MAVLink face."""

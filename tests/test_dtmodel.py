@@ -1,0 +1,79 @@
+import numpy as np
+import pytest
+
+from companion.core.dtmodel import RK4DTModel
+from companion.core.integrators import integrate_accurate
+from tests.conftest import random_network, random_states
+
+
+def fd_jacobians(model, x, u, eps=1e-6):
+    a = np.column_stack([(model.step(x + eps * e, u) - model.step(x - eps * e, u)) / (2 * eps) for e in np.eye(8)])
+    b = np.column_stack([(model.step(x, u + eps * e) - model.step(x, u - eps * e)) / (2 * eps) for e in np.eye(4)])
+    return a, b
+
+
+@pytest.fixture(params=["random-net", "rk4"])
+def model(request, dyn):
+    if request.param == "random-net":
+        return random_network(np.random.default_rng(5))
+    return RK4DTModel(dyn, 0.25, 0.25)
+
+
+def test_jacobians_against_finite_differences(model, params):
+    rng = np.random.default_rng(7)
+    X, U = random_states(rng, 6, params)
+    A, B, h = model.linearize(X, U)
+    for k in range(len(X)):
+        fa, fb = fd_jacobians(model, X[k], U[k])
+        assert np.allclose(A[k], fa, atol=1e-6, rtol=1e-5)
+        assert np.allclose(B[k], fb, atol=1e-8, rtol=1e-5)
+        # eq. (13) reproduces the nonlinear step at the linearisation point
+        assert np.allclose(A[k] @ X[k] + B[k] @ U[k] + h[k], model.step(X[k], U[k]), atol=1e-10)
+
+
+def test_linearisation_is_first_order(model, params):
+    rng = np.random.default_rng(8)
+    X, U = random_states(rng, 1, params)
+    A, B, h = model.linearize(X, U)
+    dx = rng.normal(size=8) * 1e-3
+    du = rng.normal(size=4) * 1e-2
+    lin = A[0] @ (X[0] + dx) + B[0] @ (U[0] + du) + h[0]
+    exact = model.step(X[0] + dx, U[0] + du)
+    assert np.abs(lin - exact).max() < 1e-4
+
+
+def test_rollout_matches_repeated_steps(model, params):
+    rng = np.random.default_rng(9)
+    X, U = random_states(rng, 10, params)
+    traj = model.rollout(X[0], U)
+    x = X[0]
+    for k in range(10):
+        x = model.step(x, U[k])
+        assert np.allclose(traj[k + 1], x)
+
+
+def test_batched_step_equals_single(model, params):
+    rng = np.random.default_rng(10)
+    X, U = random_states(rng, 5, params)
+    batch = model.step(X, U)
+    for k in range(5):
+        assert np.allclose(batch[k], model.step(X[k], U[k]))
+
+
+def test_network_psi_input_is_wrapped():
+    net = random_network(np.random.default_rng(11))
+    x = np.array([1.0, 2.0, 3.0, 0.3, 0.2, 0.01, 0.1, 0.2])
+    u = np.array([10.0, 1.0, 5.0, 2.0])
+    shifted = x.copy()
+    shifted[3] += 6 * np.pi
+    a, b = net.step(x, u), net.step(shifted, u)
+    assert np.allclose(a[[0, 1, 2, 4, 5, 6, 7]], b[[0, 1, 2, 4, 5, 6, 7]])
+    assert np.isclose(b[3] - a[3], 6 * np.pi)  # yaw stays on the caller's branch
+
+
+def test_rk4_h1_unstable_where_yaw_damping_is_steep(dyn):
+    """RK4 at h = 1 s blows up at high yaw rate: d r_dot / d r ~ -15 /s is beyond its stability bound."""
+    x = np.array([0, 0, 0, 0, 0, 0, 0, 0.8])
+    bad = RK4DTModel(dyn, 1.0, 1.0).step(x, np.zeros(4))
+    ref = integrate_accurate(dyn, x, np.zeros(4), 1.0)
+    assert abs(bad[7] - ref[7]) > 1.0
