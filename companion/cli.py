@@ -46,12 +46,76 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     raise SystemExit(f"unknown benchmark {args.what!r}")
 
 
-def _cmd_demo(args: argparse.Namespace) -> int:
-    from companion.bench import model as bench_model
+def _print_summary(s: dict) -> None:
+    print(f"{s['model']} / {s['scenario']}: completed={s['completed']}  sim {s['sim_time_s']:.0f} s  "
+          f"N={s.get('horizon')}  QP {s['qp_solver']}")
+    for p in s["phases"]:
+        err = p["max_abs_err_m"]
+        txt = ", ".join("-" if e is None else f"{100 * e:.2f}" for e in err)
+        print(f"  {p['name']:<11} {p['kind']:<10} {p['duration_s']:7.1f} s  max |e| (x, y, z) [cm]: {txt}"
+              + (f"   max 3D {100 * p['max_3d_err_m']:.2f} cm" if p["max_3d_err_m"] is not None else ""))
+    v, tk, it = s["violations"], s["tick_ms"], s["sqp_iterations"]
+    print(f"  violations: input {v['input']}, velocity {v['velocity']} (max excess {100 * v['max_velocity_excess']:.2f} %)")
+    print(f"  tick [ms]: median {tk['median']:.2f}  p95 {tk['p95']:.2f}  p99 {tk['p99']:.2f}  max {tk['max']:.2f};"
+          f"  SQP iterations median {it['median']:.0f}, max {it['max']}")
 
-    print("Table 2 of the paper, reproduced (companion bench model):")
-    print(bench_model.format_table(bench_model.run()))
-    return 0
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from companion.sim import simulate, write_log
+
+    def progress(t: float, phase: str) -> None:
+        if not args.json:
+            print(f"\r  t = {t:6.0f} s  {phase:<12}", end="", file=sys.stderr, flush=True)
+
+    summary, log = simulate(args.model, args.scenario, args.mission, horizon=args.horizon,
+                            qp_backend=args.qp_backend, progress=progress)
+    if not args.json:
+        print("\r" + " " * 40 + "\r", end="", file=sys.stderr)
+    if args.log:
+        write_log(args.log, log)
+    if args.plots:
+        from companion.config import load_vehicle
+        from companion.plots import plot_run
+
+        plot_run(log, summary, load_vehicle(), args.plots)
+    if args.json:
+        print(json.dumps(summary, indent=1))
+    else:
+        _print_summary(summary)
+    return 0 if summary["completed"] else 1
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    """The paper's six runs (NN-1/NN-2 x three scenarios), the summary table and Figures 2-7.
+
+    For now the SITL's plant runs in-process; the MAVLink/UDP demo is the SITL/companion issue.
+    """
+    from pathlib import Path
+
+    from companion.config import load_vehicle
+    from companion.plots import plot_run, plot_scenarios
+    from companion.sim import simulate, write_log
+
+    out = Path(args.out)
+    params = load_vehicle()
+    results = {}
+    for model in args.models.split(","):
+        logs = {}
+        for scenario in args.scenarios.split(","):
+            print(f"running {model} / {scenario} ...", file=sys.stderr, flush=True)
+            summary, log = simulate(model, scenario)
+            write_log(out / f"{model}-{scenario}.csv", log)
+            plot_run(log, summary, params, out)
+            logs[scenario] = log
+            results[f"{model}/{scenario}"] = summary
+            if not args.json:
+                _print_summary(summary)
+        plot_scenarios(logs, model, out)
+    if args.json:
+        print(json.dumps(results, indent=1))
+    else:
+        print(f"logs and figures in {out}/")
+    return 0 if all(r["completed"] for r in results.values()) else 1
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -79,7 +143,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--models-dir", help="folder with the model files (default config/models)")
     p.set_defaults(func=_cmd_bench)
 
-    p = sub.add_parser("demo", help="the paper's mission on the bundled SITL")
+    p = sub.add_parser("simulate", help="the whole mission in closed loop, in-process")
+    p.add_argument("--model", default="nn1", help="nn1, nn2, nn1-large, nn2-large, rk4, or a model file")
+    p.add_argument("--scenario", default="nominal", help="nominal, disturbed, sway-fault, or a scenario file")
+    p.add_argument("--mission", default="paper", help="mission name or file (default paper)")
+    p.add_argument("--horizon", type=int, help="override N")
+    p.add_argument("--qp-backend", help="override the QP backend")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--log", help="write a CSV, one row per tick")
+    p.add_argument("--plots", help="write the figures (PNG) into this folder")
+    p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("demo", help="the paper's mission, six runs, with figures")
+    p.add_argument("--models", default="nn1,nn2")
+    p.add_argument("--scenarios", default="nominal,disturbed,sway-fault")
+    p.add_argument("--out", default="runs/demo", help="folder for logs and figures")
+    p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_demo)
     return parser
 

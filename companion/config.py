@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import tomllib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from companion.core.schema import ConfigError
+from companion.core.mission import Mission
+from companion.core.nmpc import NMPCSettings
+from companion.core.qp import check_backend
+from companion.core.references import SetpointSpec, TrajectorySpec
+from companion.core.schema import ConfigError, Section
 from companion.core.vehicle import VehicleParams
 
 #: The repository's config/ folder (also used when the package is installed in editable mode).
@@ -29,3 +34,128 @@ def load_vehicle(path: str | Path | None = None) -> VehicleParams:
     """Load and validate ``vehicle.toml`` (default: ``config/vehicle.toml``)."""
     path = Path(path) if path is not None else CONFIG_DIR / "vehicle.toml"
     return VehicleParams.from_mapping(read_toml(path), source=str(path))
+
+
+# ----- missions --------------------------------------------------------------------------------
+def mission_from_mapping(data: dict[str, Any], source: str) -> Mission:
+    """Validate a parsed mission file (see config/missions/paper.toml)."""
+    from companion.core.expr import ExpressionError, compile_expr
+
+    root = Section(data, source)
+    name = root.string("name")
+    root.string("description", "")
+    start = root.section("start", optional=True)
+    position = start.vector("position", 3, (0.0, 0.0, 0.0))
+    yaw = start.number("yaw", 0.0)
+    hold_s = start.number("hold_s", 0.0, nonnegative=True)
+    start.done()
+    raw_phases = root.raw("phases")
+    if not isinstance(raw_phases, list) or not raw_phases:
+        raise ConfigError(source, "phases", "expected at least one [[phases]] table")
+    phases: list[TrajectorySpec | SetpointSpec] = []
+    for i, raw in enumerate(raw_phases):
+        ph = Section(raw, source, f"phases[{i}]")
+        pname = ph.string("name")
+        kind = ph.string("kind", choices=("trajectory", "setpoint"))
+        if kind == "trajectory":
+            exprs = {}
+            for key, names in (("x", ("t",)), ("y", ("t", "x")), ("z", ("t", "x", "y"))):
+                text = ph.string(key)
+                try:
+                    compile_expr(text, names)
+                except ExpressionError as exc:
+                    raise ph.error(key, str(exc)) from None
+                exprs[key] = text
+            phases.append(TrajectorySpec(pname, ph.number("duration_s", positive=True), **exprs))
+        else:
+            phases.append(
+                SetpointSpec(
+                    pname,
+                    ph.vector("target", 3),  # type: ignore[arg-type]
+                    ph.number("speed", positive=True),
+                    ph.number("accel", positive=True),
+                    ph.number("tolerance", positive=True),
+                    ph.number("timeout_s", positive=True),
+                )
+            )
+        ph.done()
+    root.done()
+    return Mission(name, tuple(phases), position, yaw, hold_s)  # type: ignore[arg-type]
+
+
+def resolve_named(folder: str, name_or_path: str | Path) -> Path:
+    """``paper`` -> ``config/missions/paper.toml``; a path is returned as given."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        return p
+    path = CONFIG_DIR / folder / f"{name_or_path}.toml"
+    if not path.exists():
+        known = sorted(q.stem for q in (CONFIG_DIR / folder).glob("*.toml"))
+        raise ConfigError(str(path), "<file>", f"no {folder[:-1]} named {name_or_path!r}; known: {', '.join(known)}")
+    return path
+
+
+def load_mission(name_or_path: str | Path = "paper") -> Mission:
+    path = resolve_named("missions", name_or_path)
+    return mission_from_mapping(read_toml(path), str(path))
+
+
+# ----- controller ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ControllerConfig:
+    nmpc: NMPCSettings
+    observer_gain: float
+    observer_bound: tuple[float, ...]
+
+
+def load_controller(model: str, path: str | Path | None = None, **overrides: Any) -> ControllerConfig:
+    """Settings for ``model`` from ``controller.toml``: [nmpc] with the model's table on top."""
+    path = Path(path) if path is not None else CONFIG_DIR / "controller.toml"
+    root = Section(read_toml(path), str(path))
+    base = root.section("nmpc")
+    models = root.section("models")
+    key = model if models.has(model) else ("rk4" if model.startswith("rk4") else model)
+    if not models.has(key):
+        raise ConfigError(str(path), f"models.{model}", f"no controller settings for model {model!r}")
+    per = models.section(key)
+
+    def pick(name: str, reader: str, *args: Any, **kw: Any) -> Any:
+        sec = per if per.has(name) else base
+        return getattr(sec, reader)(name, *args, **kw)
+
+    fields = dict(
+        horizon=pick("horizon", "integer", minimum=1, maximum=400),
+        q_diag=pick("q_diag", "vector", 8, nonnegative=True),
+        r_trajectory=pick("r_trajectory", "number", positive=True),
+        r_setpoint=pick("r_setpoint", "number", positive=True),
+        eps=pick("eps", "number", positive=True),
+        max_iterations=pick("max_iterations", "integer", minimum=1),
+        trust_init=pick("trust_init", "number", positive=True),
+        trust_min=pick("trust_min", "number", positive=True),
+        trust_max=pick("trust_max", "number", positive=True),
+        trust_grow=pick("trust_grow", "number", minimum=1.0),
+        trust_shrink=pick("trust_shrink", "number", positive=True, maximum=1.0),
+        input_margin=pick("input_margin", "number", nonnegative=True, maximum=0.5),
+        velocity_margin=pick("velocity_margin", "vector", 4, nonnegative=True),
+        qp_backend=pick("qp_backend", "string"),
+    )
+    fields.update({k: v for k, v in overrides.items() if v is not None})
+    try:
+        check_backend(fields["qp_backend"])
+    except ValueError as exc:
+        raise ConfigError(str(path), "nmpc.qp_backend", str(exc)) from None
+    try:
+        settings = NMPCSettings(**fields)
+    except ValueError as exc:
+        raise ConfigError(str(path), "nmpc", str(exc)) from None
+    per.done()
+    for other in list(models._data):  # noqa: SLF001 - the other model tables are valid too
+        models._seen.add(other)  # noqa: SLF001
+    models.done()
+    base.done()
+    obs = root.section("observer")
+    gain = obs.number("gain", positive=True, maximum=1.0)
+    bound = obs.vector("bound", 4, nonnegative=True)
+    obs.done()
+    root.done()
+    return ControllerConfig(settings, gain, bound)

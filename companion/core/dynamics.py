@@ -58,6 +58,20 @@ class Dynamics:
         out[..., 4:8] = rhs * self._inv_mass
         return out
 
+    def inverse(self, x: np.ndarray, nu_dot: np.ndarray) -> np.ndarray:
+        """The combined input tau + d that gives body acceleration ``nu_dot`` (..., 4) at ``x`` (..., 8).
+
+        Eq. (2) solved for tau: the feed-forward u_d of the reference in cost (7).
+        """
+        x = np.asarray(x, dtype=float)
+        u, v, r = x[..., 4], x[..., 5], x[..., 7]
+        nu = x[..., 4:8]
+        rest = (self._lin + self._quad * np.abs(nu)) * nu + self._restoring
+        rest[..., 0] += self._my * v * r
+        rest[..., 1] -= self._mx * u * r
+        rest[..., 3] += (self._mx - self._my) * u * v
+        return np.asarray(nu_dot) / self._inv_mass - rest
+
     def jacobian(self, x: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Analytic (df/dx, df/dtau) at one point, shapes (8, 8) and (8, 4)."""
         _, _, _, psi, u, v, w, r = np.asarray(x, dtype=float)

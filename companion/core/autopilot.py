@@ -1,0 +1,82 @@
+"""One control tick, independent of any transport: mission phases, disturbance estimate, NN-sQP.
+
+The companion process (over MAVLink or CAN) and the in-process simulation both drive this object:
+``tick(t, x)`` with the vehicle's clock and state in, the thrust out.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.core.dtmodel import DTModel
+from companion.core.dynamics import Dynamics
+from companion.core.estimation import InputDisturbanceObserver
+from companion.core.mission import Mission, MissionRunner, PhaseEvent
+from companion.core.nmpc import NMPCSettings, NNSQP, SolveResult
+from companion.core.vehicle import VehicleParams
+
+
+@dataclass
+class TickOutput:
+    tau: np.ndarray
+    reference: np.ndarray
+    phase: int
+    phase_name: str
+    kind: str
+    d_hat: np.ndarray
+    solve_ms: float
+    result: SolveResult | None
+    events: list[PhaseEvent] = field(default_factory=list)
+    finished: bool = False
+
+
+class Autopilot:
+    def __init__(
+        self,
+        model: DTModel,
+        params: VehicleParams,
+        settings: NMPCSettings,
+        mission: Mission,
+        observer_gain: float,
+        observer_bound: tuple[float, ...],
+    ) -> None:
+        self.model = model
+        self.params = params
+        self.settings = settings
+        self.mpc = NNSQP(model, params, settings)
+        self.dynamics = Dynamics(params)
+        self.observer = InputDisturbanceObserver(model, observer_gain, np.asarray(observer_bound))
+        self.runner = MissionRunner(mission)
+
+    def set_failed_axes(self, axes: set[int]) -> None:
+        self.mpc.set_failed_axes(axes)
+
+    def tick(self, t: float, x: np.ndarray) -> TickOutput:
+        """Compute the thrust for the state ``x`` (8,) measured at vehicle time ``t`` [s]."""
+        t0 = time.perf_counter()
+        x = np.asarray(x, dtype=float)
+        if not np.all(np.isfinite(x)):
+            raise ValueError("state is not finite")
+        events: list[PhaseEvent] = []
+        if self.runner.index < -1:
+            events += self.runner.start(t, x)
+        else:
+            events += self.runner.update(t, x)
+        runner = self.runner
+        if runner.finished:
+            self.observer.applied(x, np.zeros(4))
+            return TickOutput(np.zeros(4), np.full(8, np.nan), runner.index, runner.spec.name, runner.kind,
+                              self.observer.d_hat.copy(), 1e3 * (time.perf_counter() - t0), None, events, True)
+        d_hat = self.observer.update(x)
+        N, T = self.settings.horizon, self.model.T
+        x_ref = runner.horizon(t, N, T, float(x[3]))
+        # Feed-forward u_d: the thrust that makes the model follow the reference, less the disturbance.
+        u_ref = self.dynamics.inverse(x_ref, runner.horizon_accel(t, N, T, float(x[3]))) - d_hat
+        result = self.mpc.solve(x, x_ref, d_hat, runner.kind, u_ref, self.observer.offset)
+        self.observer.applied(x, result.tau)
+        ref_now = runner.reference_now(t, float(x[3]))
+        return TickOutput(result.tau, ref_now, runner.index, runner.spec.name, runner.kind, d_hat,
+                          1e3 * (time.perf_counter() - t0), result, events)

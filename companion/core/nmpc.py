@@ -1,0 +1,313 @@
+"""The NN-sQP NMPC: Algorithm 2 of the paper (feasibility-perturbed SQP with a trust region).
+
+Problem (8) with cost (7): sum over the horizon of ||x(k+i) - x_d(k+i)||_Q^2 (i = 1..N, the predicted
+states) plus ||tau(k+i)||_R^2 (i = 0..N-1), subject to the DT model, the input box (4a) on tau alone
+(tightened by a margin) and the velocity box (4b) on the predicted states (backed off by a margin so
+the plant, not only the model, keeps it). The model is fed tau + d_hat, d_hat held over the horizon.
+
+Each SQP iteration linearises the model along the current feasible sequence (eq. 13), condenses the
+QP in the step dU = U - U_bar (14), adds the trust region |dU| <= delta * tau_max, solves, rolls the
+nonlinear model out and accepts the step only if the rollout is feasible and lowers the cost
+(growing delta), otherwise shrinks delta. When the current sequence is itself infeasible (a state
+already outside the box, or a disturbance change), the velocity bounds of the QP are relaxed to the
+current violation and any step that reduces the violation is accepted (feasibility restoration), so
+the controller never locks up on a stale input.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.core.dtmodel import NX, DTModel
+from companion.core.qp import QPError, QPProblem, check_backend, solve
+from companion.core.vehicle import VehicleParams
+
+FEAS_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class NMPCSettings:
+    """Controller configuration (see config/controller.toml).
+
+    Attributes:
+        horizon: N, steps of the model's T.
+        q_diag: diagonal of Q over (x, y, z, psi, u, v, w, r).
+        r_trajectory / r_setpoint: R = r * I in trajectory / set-point phases.
+        eps: stop when max_j |dU_j| / tau_max_j <= eps.
+        max_iterations: QP solves per tick at most.
+        trust_init, trust_min, trust_max: trust-region half-width as a fraction of tau_max.
+        trust_grow, trust_shrink: factors on success / rejection.
+        input_margin: the input box is tau_max * (1 - input_margin).
+        velocity_margin: back-off [m/s, m/s, m/s, rad/s] from the speed limits on the prediction.
+        qp_backend: qpsolvers backend name.
+    """
+
+    horizon: int = 10
+    q_diag: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 0.1, 0.1, 0.1, 0.1)
+    r_trajectory: float = 1e-5
+    r_setpoint: float = 1e-3
+    eps: float = 1e-3
+    max_iterations: int = 10
+    trust_init: float = 0.3
+    trust_min: float = 1e-3
+    trust_max: float = 2.0
+    trust_grow: float = 2.0
+    trust_shrink: float = 0.25
+    input_margin: float = 0.02
+    velocity_margin: tuple[float, float, float, float] = (0.02, 0.006, 0.02, 0.02)
+    qp_backend: str = "daqp"
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        if len(self.q_diag) != NX or min(self.q_diag) < 0:
+            raise ValueError("q_diag must be 8 non-negative numbers")
+        if self.r_trajectory <= 0 or self.r_setpoint <= 0:
+            raise ValueError("R weights must be > 0")
+        if not 0 < self.trust_min <= self.trust_init <= self.trust_max:
+            raise ValueError("need 0 < trust_min <= trust_init <= trust_max")
+        if not 0 <= self.input_margin < 1:
+            raise ValueError("input_margin must be in [0, 1)")
+        check_backend(self.qp_backend)
+
+
+@dataclass
+class Timings:
+    linearize_ms: float = 0.0
+    build_qp_ms: float = 0.0
+    qp_ms: float = 0.0
+    rollout_ms: float = 0.0
+
+
+@dataclass
+class SolveResult:
+    """Outcome of one tick.
+
+    Attributes:
+        tau: the thrust to apply now (4,) [N, N, N, N m], within the limits.
+        plan: the whole input sequence (N, 4) (tau only; d_hat excluded).
+        predicted: the model's predicted states (N+1, 8) under the plan.
+        iterations: QP solves.
+        status: ``converged``, ``max_iterations``, ``trust_region`` or ``restoring`` (still infeasible).
+        violation: the plan's worst predicted excess over the backed-off velocity box.
+        cost: cost (7) of the plan.
+    """
+
+    tau: np.ndarray
+    plan: np.ndarray
+    predicted: np.ndarray
+    iterations: int
+    status: str
+    violation: float
+    cost: float
+    qp_failures: int = 0
+    timings: Timings = field(default_factory=Timings)
+
+
+class NNSQP:
+    """Args:
+    model: the DT model (neural or RK4) the prediction uses.
+    params: the vehicle (limits).
+    settings: controller settings.
+    """
+
+    def __init__(self, model: DTModel, params: VehicleParams, settings: NMPCSettings) -> None:
+        self.model = model
+        self.params = params
+        self.settings = settings
+        self.tau_max = params.thrust_limit_array * (1.0 - settings.input_margin)
+        self.v_max = params.speed_limit_array - np.asarray(settings.velocity_margin)
+        if np.any(self.v_max <= 0):
+            raise ValueError("velocity_margin leaves no room under the speed limits")
+        self.q = np.asarray(settings.q_diag, dtype=float)
+        self._failed: frozenset[int] = frozenset()
+        self._pending_failed: frozenset[int] | None = None
+        self._plan: np.ndarray | None = None  # full (N, 4) tau plan of the last tick
+
+    # ----- mode and warm start -------------------------------------------------------------
+    @property
+    def failed_axes(self) -> frozenset[int]:
+        return self._failed
+
+    def set_failed_axes(self, axes: set[int] | frozenset[int]) -> None:
+        """Thrusters unavailable from the next tick on (1 = sway: the underactuated mode)."""
+        axes = frozenset(int(a) for a in axes)
+        if any(a not in range(4) for a in axes):
+            raise ValueError(f"axes must be in 0..3, got {sorted(axes)}")
+        self._pending_failed = axes
+
+    def reset(self) -> None:
+        """Forget the warm start (the next tick starts from a feasible initial sequence)."""
+        self._plan = None
+
+    def shifted_plan(self) -> np.ndarray | None:
+        """Step (i) of Algorithm 2: the previous plan shifted by one, its last input repeated."""
+        if self._plan is None:
+            return None
+        return np.vstack([self._plan[1:], self._plan[-1:]])
+
+    # ----- the tick --------------------------------------------------------------------------
+    def solve(
+        self,
+        x0: np.ndarray,
+        x_ref: np.ndarray,
+        d_hat: np.ndarray,
+        kind: str = "trajectory",
+        u_ref: np.ndarray | None = None,
+        offset: np.ndarray | None = None,
+    ) -> SolveResult:
+        """One tick.
+
+        Args:
+            x0: measured state (8,).
+            x_ref: reference states (N, 8) for x(k+1), ..., x(k+N).
+            d_hat: disturbance estimate (4,), held over the horizon.
+            kind: ``trajectory`` or ``setpoint`` (selects R).
+            u_ref: desired thrust u_d (N, 4) of cost (7); zero when omitted.
+            offset: estimated bias (3,) of the model's position increment per step [m]; positions
+                do not feed back into the dynamics, so it shifts x(k+i) by i * offset.
+        """
+        s = self.settings
+        N = s.horizon
+        if x_ref.shape != (N, NX):
+            raise ValueError(f"x_ref must be ({N}, {NX}), got {x_ref.shape}")
+        if self._pending_failed is not None:  # mode switches happen at a tick boundary
+            self._failed, self._pending_failed = self._pending_failed, None
+        act = np.array([j for j in range(4) if j not in self._failed], dtype=int)
+        m = len(act)
+        lim = self.tau_max[act]
+        r = s.r_trajectory if kind == "trajectory" else s.r_setpoint
+        timings = Timings()
+        d_hat = np.asarray(d_hat, dtype=float)
+
+        warm = self.shifted_plan()
+        u_d = np.zeros((N, m)) if u_ref is None else np.clip(np.asarray(u_ref)[:, act], -lim, lim)
+        # Step (i): the shifted previous plan, or (first tick) the feed-forward of the reference,
+        # falling back to zero thrust if that is not feasible.
+        U = np.clip(warm[:, act], -lim, lim) if warm is not None else u_d.copy()
+
+        def full(Ua: np.ndarray) -> np.ndarray:
+            out = np.zeros((N, 4))
+            out[:, act] = Ua
+            return out + d_hat
+
+        drift = None if offset is None else np.arange(N + 1)[:, None] * np.asarray(offset)[None, :]
+
+        def rollout(Ua: np.ndarray) -> np.ndarray:
+            t0 = time.perf_counter()
+            X = self.model.rollout(x0, full(Ua))
+            if drift is not None:
+                X[:, :3] += drift
+            timings.rollout_ms += 1e3 * (time.perf_counter() - t0)
+            return X
+
+        def violation(X: np.ndarray) -> float:
+            return float(np.max(np.abs(X[1:, 4:8]) - self.v_max, initial=0.0))
+
+        def cost(X: np.ndarray, Ua: np.ndarray) -> float:
+            e = X[1:] - x_ref
+            du = Ua - u_d
+            return float(np.sum(e * e * self.q) + r * np.sum(du * du))
+
+        X = rollout(U)
+        viol, J = violation(X), cost(X, U)
+        if warm is None and viol > FEAS_TOL:
+            U0 = np.zeros((N, m))
+            X0 = rollout(U0)
+            if violation(X0) < viol:
+                U, X, viol, J = U0, X0, violation(X0), cost(X0, U0)
+        delta = s.trust_init
+        iterations, qp_failures = 0, 0
+        status = "max_iterations"
+        scale = np.tile(lim, N)
+        q_flat = np.tile(self.q, N)
+        vel_rows = (np.arange(N)[:, None] * NX + np.arange(4, 8)[None, :]).ravel()
+
+        while iterations < s.max_iterations:
+            t0 = time.perf_counter()
+            A, B, _ = self.model.linearize(X[:-1], full(U))
+            t1 = time.perf_counter()
+            timings.linearize_ms += 1e3 * (t1 - t0)
+            gamma = condense(A, B[:, :, act])  # d X[1:] / d U, (N*8, N*m)
+            err = (X[1:] - x_ref).ravel()
+            u_flat = U.ravel()
+            P = gamma.T @ (q_flat[:, None] * gamma) + r * np.eye(N * m)
+            qv = gamma.T @ (q_flat * err) + r * (u_flat - u_d.ravel())
+            V = gamma[vel_rows]
+            xv = X[1:, 4:8].ravel()
+            allowed = np.maximum(np.tile(self.v_max, N), np.abs(xv))  # relaxed while restoring
+            G = np.vstack([V, -V])
+            hvec = np.concatenate([allowed - xv, allowed + xv])
+            timings.build_qp_ms += 1e3 * (time.perf_counter() - t1)
+
+            accepted_any = False
+            while iterations < s.max_iterations:
+                iterations += 1
+                tr = delta * scale
+                prob = QPProblem(
+                    P=P, q=qv, G=G, h=hvec,
+                    lb=np.maximum(-np.tile(lim, N) - u_flat, -tr),
+                    ub=np.minimum(np.tile(lim, N) - u_flat, tr),
+                )
+                t2 = time.perf_counter()
+                try:
+                    sol = solve(prob, s.qp_backend)
+                    step = sol.x
+                except QPError:
+                    qp_failures += 1
+                    step = None
+                timings.qp_ms += 1e3 * (time.perf_counter() - t2)
+                if step is None:
+                    delta *= s.trust_shrink
+                    if delta < s.trust_min:
+                        break
+                    continue
+                step_norm = float(np.max(np.abs(step) / scale)) if step.size else 0.0
+                if step_norm <= s.eps:
+                    status = "converged"
+                    break
+                U_c = np.clip(U + step.reshape(N, m), -lim, lim)
+                X_c = rollout(U_c)
+                viol_c, J_c = violation(X_c), cost(X_c, U_c)
+                if viol <= FEAS_TOL:
+                    ok = viol_c <= FEAS_TOL and J_c < J
+                else:  # feasibility restoration
+                    ok = viol_c < viol - FEAS_TOL or (viol_c <= FEAS_TOL)
+                if ok:
+                    U, X, J, viol = U_c, X_c, J_c, viol_c
+                    delta = min(delta * s.trust_grow, s.trust_max)
+                    accepted_any = True
+                    break
+                delta *= s.trust_shrink
+                if delta < s.trust_min:
+                    break
+            if status == "converged" or not accepted_any:
+                if not accepted_any and status != "converged":
+                    status = "trust_region" if delta < s.trust_min or iterations < s.max_iterations else status
+                break
+        if viol > FEAS_TOL:
+            status = "restoring"
+        plan = np.zeros((N, 4))
+        plan[:, act] = U
+        self._plan = plan
+        tau = np.clip(plan[0], -self.params.thrust_limit_array, self.params.thrust_limit_array)
+        return SolveResult(tau, plan.copy(), X, iterations, status, viol, J, qp_failures, timings)
+
+
+def condense(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Sensitivity of the stacked states x(1..N) to the stacked inputs u(0..N-1) along eq. (13).
+
+    Block (i, j) is A_i ... A_{j+1} B_j for j <= i, zero above the diagonal. Shapes: A (N, n, n),
+    B (N, n, m) -> (N n, N m).
+    """
+    N, n, m = B.shape
+    gamma = np.zeros((N * n, N * m))
+    gamma[0:n, 0:m] = B[0]
+    for i in range(1, N):
+        rows = slice(i * n, (i + 1) * n)
+        gamma[rows, : i * m] = A[i] @ gamma[(i - 1) * n : i * n, : i * m]
+        gamma[rows, i * m : (i + 1) * m] = B[i]
+    return gamma

@@ -1,0 +1,177 @@
+"""``companion simulate``: the whole mission in closed loop with the SITL's plant, in-process.
+
+The controller ticks every T of its model; the plant integrates the accurate model (with the
+scenario's disturbance and faults) over the tick with the command held.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.config import load_controller, load_mission, load_vehicle
+from companion.core.autopilot import Autopilot
+from companion.core.dtmodel import RK4DTModel
+from companion.core.dynamics import Dynamics
+from companion.core.mission import Mission, phase_kind
+from companion.models_io import load_model, resolve_model_path
+from sitl.plant import Plant
+from sitl.scenario import Scenario, load_scenario
+
+#: Errors are measured after this settling time in each phase [s] (the paper shows no transient).
+SETTLE_S = 20.0
+#: A velocity violation is counted when the plant leaves the box by more than this fraction.
+VELOCITY_TOLERANCE = 0.01
+
+LOG_COLUMNS = (
+    ["t", "phase"] + ["x", "y", "z", "psi", "u", "v", "w", "r"] + ["tau_x", "tau_y", "tau_z", "tau_n"]
+    + ["d_x", "d_y", "d_z", "d_n"] + ["x_ref", "y_ref", "z_ref", "psi_ref"]
+    + ["dhat_x", "dhat_y", "dhat_z", "dhat_n", "solve_ms", "sqp_iters", "status"]
+)
+
+
+def load_dt_model(name: str, params):
+    """``nn1``/``nn2``/... from config/models, or ``rk4`` / ``rk4-T0.25`` (RK4 baseline, h = T)."""
+    if name.startswith("rk4"):
+        T = float(name.split("-T")[1]) if "-T" in name else 1.0
+        return RK4DTModel(Dynamics(params), T, T)
+    return load_model(resolve_model_path(name)).model
+
+
+@dataclass
+class SimLog:
+    rows: list[list[Any]]
+
+    def column(self, name: str) -> np.ndarray:
+        i = LOG_COLUMNS.index(name)
+        return np.array([r[i] for r in self.rows], dtype=float)
+
+
+def simulate(
+    model_name: str = "nn1",
+    scenario: str | Scenario = "nominal",
+    mission: str | Mission = "paper",
+    max_time_s: float = 3000.0,
+    horizon: int | None = None,
+    qp_backend: str | None = None,
+    progress=None,
+    phases: int | None = None,
+) -> tuple[dict[str, Any], SimLog]:
+    """Run the mission; returns the summary (the ``--json`` object) and the per-tick log."""
+    params = load_vehicle()
+    model = load_dt_model(model_name, params)
+    ctrl = load_controller(Path(model_name).stem, horizon=horizon, qp_backend=qp_backend)
+    scen = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    mis = mission if isinstance(mission, Mission) else load_mission(mission)
+    if phases is not None:
+        mis = Mission(mis.name, mis.phases[:phases], mis.start_position, mis.start_yaw, mis.hold_s)
+    x0 = np.zeros(8)
+    x0[:3] = mis.start_position
+    x0[3] = mis.start_yaw
+    plant = Plant(params, scen.make_disturbance(), scen.faults, x0=x0)
+    ap = Autopilot(model, params, ctrl.nmpc, mis, ctrl.observer_gain, ctrl.observer_bound)
+    failed_now: set[int] = set()
+    T = model.T
+    rows: list[list[Any]] = []
+    k = 0
+    completed = False
+    while True:
+        t = k * T
+        x = plant.x.copy()
+        # The controller learns of failed thrusters as the vehicle reports them (at the tick).
+        failed = {f.axis for f in scen.faults if f.kind == "failed" and f.active(t)}
+        if failed != failed_now:
+            ap.set_failed_axes(failed)
+            failed_now = failed
+        out = ap.tick(t, x)
+        if out.finished:
+            completed = not ap.runner.failed
+            break
+        if t >= max_time_s:
+            break
+        step = plant.step(out.tau, T)
+        res = out.result
+        rows.append(
+            [t, out.phase, *x, *step.tau_applied, *step.disturbance, *out.reference[:4], *out.d_hat,
+             out.solve_ms, res.iterations if res else 0, res.status if res else "none"]
+        )
+        if progress and k % 50 == 0:
+            progress(t, out.phase_name)
+        k += 1
+    log = SimLog(rows)
+    summary = summarize(log, mis, params, model_name, scen.name, completed, ctrl.nmpc.qp_backend, T)
+    summary["horizon"] = ctrl.nmpc.horizon
+    return summary, log
+
+
+def _stats(values: np.ndarray) -> dict[str, float]:
+    if len(values) == 0:
+        return {"median": 0.0, "p95": 0.0, "p99": 0.0, "max": 0.0}
+    return {
+        "median": float(np.median(values)),
+        "p95": float(np.percentile(values, 95)),
+        "p99": float(np.percentile(values, 99)),
+        "max": float(np.max(values)),
+    }
+
+
+def summarize(log: SimLog, mission: Mission, params, model: str, scenario: str, completed: bool,
+              backend: str, T: float) -> dict[str, Any]:
+    t = log.column("t")
+    phase = log.column("phase").astype(int)
+    pos = np.column_stack([log.column(c) for c in ("x", "y", "z")])
+    ref = np.column_stack([log.column(c) for c in ("x_ref", "y_ref", "z_ref")])
+    tau = np.column_stack([log.column(c) for c in ("tau_x", "tau_y", "tau_z", "tau_n")])
+    vel = np.column_stack([log.column(c) for c in ("u", "v", "w", "r")])
+    phases = []
+    for i, spec in enumerate(mission.phases):
+        sel = phase == i
+        if not sel.any():
+            continue
+        t_phase = t[sel] - t[sel][0]
+        win = sel.copy()
+        win[sel] = t_phase >= SETTLE_S
+        err = pos[win] - ref[win]
+        entry = {
+            "name": spec.name,
+            "kind": phase_kind(spec),
+            "duration_s": float(t_phase[-1] + T),
+            "max_abs_err_m": np.abs(err).max(axis=0).tolist() if len(err) else [None] * 3,
+            "rms_err_m": np.sqrt((err**2).mean(axis=0)).tolist() if len(err) else [None] * 3,
+            "max_3d_err_m": float(np.linalg.norm(err, axis=1).max()) if len(err) else None,
+        }
+        phases.append(entry)
+    lim_v = params.speed_limit_array
+    excess = np.abs(vel) / lim_v - 1.0
+    solve_ms = log.column("solve_ms")
+    iters = log.column("sqp_iters")
+    return {
+        "model": model,
+        "scenario": scenario,
+        "completed": bool(completed),
+        "sim_time_s": float(t[-1] + T) if len(t) else 0.0,
+        "hold_s": mission.hold_s,
+        "phases": phases,
+        "violations": {
+            "input": int(np.sum(np.any(np.abs(tau) > params.thrust_limit_array + 1e-9, axis=1))),
+            "velocity": int(np.sum(np.any(excess > VELOCITY_TOLERANCE, axis=1))),
+            "max_velocity_excess": float(max(0.0, excess.max())) if len(excess) else 0.0,
+        },
+        "tick_ms": _stats(solve_ms),
+        "sqp_iterations": {"median": float(np.median(iters)), "max": int(iters.max())} if len(iters) else {},
+        "qp_solver": backend,
+    }
+
+
+def write_log(path: str | Path, log: SimLog) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(LOG_COLUMNS)
+        for row in log.rows:
+            w.writerow([f"{v:.6g}" if isinstance(v, float) else v for v in row])

@@ -1,0 +1,115 @@
+import numpy as np
+import pytest
+
+from companion.config import load_controller, load_mission
+from companion.core.nmpc import NMPCSettings, NNSQP, condense
+from companion.core.qp import QPProblem, available_backends, solve
+from companion.models_io import MODELS_DIR, load_model
+from companion.sim import simulate
+from tests.conftest import random_states
+
+
+@pytest.fixture(scope="module")
+def nn2():
+    return load_model(MODELS_DIR / "nn2.json").model
+
+
+def test_condensed_qp_matches_brute_force_linear_rollout(nn2, params):
+    """The pure builder's sensitivity Gamma against a rollout of the linearised model (13)."""
+    rng = np.random.default_rng(0)
+    N = 6
+    x0, _ = random_states(rng, 1, params)
+    U = rng.uniform(-0.5, 0.5, (N, 4)) * params.thrust_limit_array
+    X = nn2.rollout(x0[0], U)
+    A, B, h = nn2.linearize(X[:-1], U)
+    gamma = condense(A, B)
+    dU = rng.normal(size=(N, 4))
+    x = x0[0].copy()
+    lin = []
+    for i in range(N):
+        x = A[i] @ x + B[i] @ (U[i] + dU[i]) + h[i]
+        lin.append(x)
+    assert np.allclose(np.array(lin).ravel(), X[1:].ravel() + gamma @ dU.ravel(), atol=1e-9)
+
+
+@pytest.mark.parametrize("backend", available_backends())
+def test_every_backend_solves_the_same_qp(backend):
+    rng = np.random.default_rng(1)
+    M = rng.normal(size=(8, 8))
+    prob = QPProblem(P=M @ M.T + np.eye(8), q=rng.normal(size=8), G=rng.normal(size=(4, 8)), h=np.ones(4),
+                     lb=-np.ones(8), ub=np.ones(8))
+    ref = solve(prob, "quadprog" if "quadprog" in available_backends() else available_backends()[0]).x
+    assert np.allclose(solve(prob, backend).x, ref, atol=1e-4)
+
+
+def test_unknown_backend_lists_installed():
+    with pytest.raises(ValueError, match="installed: "):
+        NMPCSettings(qp_backend="nosuch")
+
+
+def tick_setup(nn2, params, N=10):
+    settings = load_controller("nn2").nmpc
+    mpc = NNSQP(nn2, params, settings)
+    x0 = np.array([0, 0, 5, 0.3, 0.2, 0.0, 0.0, 0.0])
+    ref = np.tile(x0, (N, 1))
+    ref[:, 0] = 0.2 * 0.25 * np.arange(1, N + 1) + 0.5
+    ref[:, 4] = 0.2
+    return mpc, x0, ref
+
+
+def test_underactuated_switch_at_tick_boundary(nn2, params):
+    mpc, x0, ref = tick_setup(nn2, params)
+    ref[:, 1] = 0.5  # ask for a sideways move, which wants sway thrust
+    full = mpc.solve(x0, ref, np.zeros(4))
+    assert np.abs(full.plan[:, 1]).max() > 1.0
+    mpc.set_failed_axes({1})
+    assert mpc.failed_axes == frozenset()  # takes effect at the next tick only
+    under = mpc.solve(x0, ref, np.zeros(4))
+    assert mpc.failed_axes == {1} and np.all(under.plan[:, 1] == 0.0)
+    mpc.set_failed_axes(set())
+    back = mpc.solve(x0, ref, np.zeros(4))
+    assert np.abs(back.plan[:, 1]).max() > 1.0
+
+
+def test_feasibility_restoration_does_not_lock_up(nn2, params):
+    """Start outside the velocity box: every plan is infeasible; the SQP must still reduce the excess."""
+    mpc, x0, ref = tick_setup(nn2, params)
+    x0 = x0.copy()
+    x0[5] = 0.2  # sway far above 0.12
+    first = mpc.solve(x0, ref, np.zeros(4))
+    assert first.iterations >= 1
+    zero_plan_excess = np.abs(nn2.rollout(x0, np.zeros((10, 4)))[1:, 5]).max() - mpc.v_max[1]
+    assert first.violation < zero_plan_excess  # improved on the initial sequence
+    assert first.tau[1] < -5.0  # pushes the sway speed down
+    assert np.all(np.abs(first.tau) <= params.thrust_limit_array)
+
+
+def test_inputs_within_tightened_box(nn2, params):
+    mpc, x0, ref = tick_setup(nn2, params)
+    ref[:, 2] = 30.0  # a far target saturates heave
+    res = mpc.solve(x0, ref, np.array([5.0, 0, 0, 0]))
+    assert np.all(np.abs(res.plan) <= mpc.tau_max + 1e-9)
+    assert np.abs(res.plan[:, 2]).max() > 0.9 * mpc.tau_max[2]
+
+
+def test_short_phase_tracked_and_constraints_held():
+    summary, _ = simulate("nn2", "nominal", phases=1)
+    assert summary["completed"]
+    assert max(summary["phases"][0]["max_abs_err_m"]) < 0.025
+    assert summary["violations"]["input"] == 0
+
+
+def test_same_seed_same_trajectory():
+    a, log_a = simulate("nn2", "disturbed", phases=1)
+    b, log_b = simulate("nn2", "disturbed", phases=1)
+    cols = ["x", "y", "z", "tau_x", "tau_y", "d_y"]
+    for c in cols:
+        assert np.array_equal(log_a.column(c), log_b.column(c))
+    assert np.abs(log_a.column("d_y")).max() > 1.0  # the disturbance really acted
+
+
+def test_mission_file_holds_the_papers_phases():
+    m = load_mission("paper")
+    assert [p.name for p in m.phases] == ["descent", "transit", "inspection"]
+    assert m.phases[0].duration_s == 100 and m.phases[2].duration_s == 800
+    assert m.phases[1].target == (60.0, 10.0, 30.0)
