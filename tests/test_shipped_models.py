@@ -7,7 +7,9 @@ from companion.core.integrators import integrate_accurate
 from companion.models_io import MODELS_DIR, load_model
 from companion.training.pipeline import load_dataset
 
-SHIPPED = [("nn1", 1.0, 48), ("nn2", 0.25, 40)]
+SHIPPED = [("nn1", 1.0, 48), ("nn2", 0.25, 40)] + [
+    (n, T, h) for n, T, h in (("nn1-large", 1.0, 96), ("nn2-large", 0.25, 80)) if (MODELS_DIR / f"{n}.json").exists()
+]
 
 
 @pytest.mark.parametrize("name,T,hidden", SHIPPED)

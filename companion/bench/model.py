@@ -56,9 +56,11 @@ def run(models_dir: str | Path | None = None, accurate_samples: int = 40) -> dic
     out: dict[str, Any] = {}
     train_samples = {}
     entries = []
-    for name in ("nn1", "nn2"):
+    extra = [n for n in ("nn1-large", "nn2-large") if (models_dir / f"{n}.json").exists()]
+    for name in ("nn1", "nn2", *extra):
         mf = load_model(models_dir / f"{name}.json")
-        entries.append((name, mf.model, tests[name]))
+        ds = load_dataset(models_dir / f"{name}.test.npz") if name in extra else tests[name]
+        entries.append((name, mf.model, ds))
         train_samples[name] = mf.meta.get("samples", {}).get("train")
     entries.append(("rk4_h0.25", RK4DTModel(dyn, 0.25, 0.25), by_T[0.25]))
     entries.append(("rk4_h1", RK4DTModel(dyn, 1.0, 1.0), by_T[1.0]))
@@ -66,6 +68,8 @@ def run(models_dir: str | Path | None = None, accurate_samples: int = 40) -> dic
     for name, model, ds in entries:
         pred = model.step(ds.x, ds.tau)
         entry: dict[str, Any] = {"T": ds.T}
+        if hasattr(model, "hidden"):
+            entry["hidden"] = model.hidden
         if name.startswith("rk4"):
             with np.errstate(all="ignore"):
                 # Diverged: non-finite, or velocities beyond DIVERGE_FACTOR times the sampled range.
@@ -106,7 +110,9 @@ def format_table(res: dict[str, Any]) -> str:
     lines = [
         f"{'model':<10} {'T [s]':>6} {'MSE':>10} {'eval [us]':>10} {'ratio':>8} {'diverged':>9}   worst output",
     ]
-    for key in ("nn1", "nn2", "rk4_h0.25", "rk4_h1"):
+    for key in ("nn1", "nn2", "nn1-large", "nn2-large", "rk4_h0.25", "rk4_h1"):
+        if key not in res:
+            continue
         e = res[key]
         worst = int(np.nanargmax(e["mse_per_output"])) if np.all(np.isfinite(e["mse_per_output"])) else 0
         lines.append(
