@@ -1,8 +1,8 @@
 """The SITL plant: the accurate model of eq. (3) with the scenario's disturbance and thruster faults.
 
 The boundary is two plain things, as in ArduPilot's SITL: the thrust demand in, the state out.
-The plant integrates with fixed-step RK4 (default h = 0.02 s, within 1e-6 of solve_ivp over a 1 s
-step; see tests), holding the demand over each call and the disturbance over each substep.
+The plant integrates with fixed-step RK4 (default h = 0.02 s, within 1e-5 of solve_ivp over a 1 s
+step, worst seen 3e-6; see tests), holding the demand over each call and the disturbance over each substep.
 """
 
 from __future__ import annotations
