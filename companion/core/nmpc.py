@@ -222,7 +222,8 @@ class NNSQP:
         delta = s.trust_init
         iterations, qp_failures = 0, 0
         status = "max_iterations"
-        scale = np.tile(lim, N)
+        scale = np.tile(lim, N)  # per-variable tau_max, also the input box
+        v_max_flat = np.tile(self.v_max, N)
         q_flat = np.tile(self.q, N)
         vel_rows = (np.arange(N)[:, None] * NX + np.arange(4, 8)[None, :]).ravel()
 
@@ -238,7 +239,7 @@ class NNSQP:
             qv = gamma.T @ (q_flat * err) + r * (u_flat - u_d.ravel())
             V = gamma[vel_rows]
             xv = X[1:, 4:8].ravel()
-            allowed = np.maximum(np.tile(self.v_max, N), np.abs(xv))  # relaxed while restoring
+            allowed = np.maximum(v_max_flat, np.abs(xv))  # relaxed while restoring
             G = np.vstack([V, -V])
             hvec = np.concatenate([allowed - xv, allowed + xv])
             timings.build_qp_ms += 1e3 * (time.perf_counter() - t1)
@@ -249,8 +250,8 @@ class NNSQP:
                 tr = delta * scale
                 prob = QPProblem(
                     P=P, q=qv, G=G, h=hvec,
-                    lb=np.maximum(-np.tile(lim, N) - u_flat, -tr),
-                    ub=np.minimum(np.tile(lim, N) - u_flat, tr),
+                    lb=np.maximum(-scale - u_flat, -tr),
+                    ub=np.minimum(scale - u_flat, tr),
                 )
                 t2 = time.perf_counter()
                 try:
