@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test install bench lint clean
+.PHONY: demo test install bench lint dialect paper-runs clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -24,6 +24,14 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/companion bench model
+
+paper-runs: $(STAMP)
+	$(VENV)/bin/companion paper-runs
+
+# Regenerate the ESC_INFO / ESC_STATUS messages that pymavlink's PyPI build leaves out.
+dialect: $(STAMP)
+	cd companion/link && ../../$(PY) -m pymavlink.tools.mavgen --lang=Python3 --wire-protocol=2.0 \
+		--output=esc_messages_gen.py esc_messages.xml
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check companion sitl tests

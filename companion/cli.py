@@ -55,7 +55,8 @@ def _print_summary(s: dict) -> None:
         print(f"  {p['name']:<11} {p['kind']:<10} {p['duration_s']:7.1f} s  max |e| (x, y, z) [cm]: {txt}"
               + (f"   max 3D {100 * p['max_3d_err_m']:.2f} cm" if p["max_3d_err_m"] is not None else ""))
     v, tk, it = s["violations"], s["tick_ms"], s["sqp_iterations"]
-    print(f"  violations: input {v['input']}, velocity {v['velocity']} (max excess {100 * v['max_velocity_excess']:.2f} %)")
+    print(f"  violations: input {v['input']}, velocity {v['velocity']} "
+          f"(max excess {100 * v['max_velocity_excess']:.2f} %)")
     print(f"  tick [ms]: median {tk['median']:.2f}  p95 {tk['p95']:.2f}  p99 {tk['p99']:.2f}  max {tk['max']:.2f};"
           f"  SQP iterations median {it['median']:.0f}, max {it['max']}")
 
@@ -68,7 +69,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             print(f"\r  t = {t:6.0f} s  {phase:<12}", end="", file=sys.stderr, flush=True)
 
     summary, log = simulate(args.model, args.scenario, args.mission, horizon=args.horizon,
-                            qp_backend=args.qp_backend, progress=progress)
+                            qp_backend=args.qp_backend, progress=progress, encoding=args.encoding)
     if not args.json:
         print("\r" + " " * 40 + "\r", end="", file=sys.stderr)
     if args.log:
@@ -85,11 +86,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0 if summary["completed"] else 1
 
 
-def _cmd_demo(args: argparse.Namespace) -> int:
-    """The paper's six runs (NN-1/NN-2 x three scenarios), the summary table and Figures 2-7.
-
-    For now the SITL's plant runs in-process; the MAVLink/UDP demo is the SITL/companion issue.
-    """
+def _cmd_paper_runs(args: argparse.Namespace) -> int:
+    """The paper's six runs (NN-1/NN-2 x three scenarios) in-process, the table and Figures 2-7."""
     from pathlib import Path
 
     from companion.config import load_vehicle
@@ -116,6 +114,38 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     else:
         print(f"logs and figures in {out}/")
     return 0 if all(r["completed"] for r in results.values()) else 1
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from companion.process import run_companion
+
+    summary = run_companion(
+        model=args.model, mission=args.mission, config=args.config, vehicle=args.vehicle,
+        transport=args.transport, lockstep=args.lockstep, start=args.start, log_path=args.log,
+        summary_path=args.summary, can_interface=args.can_interface, can_channel=args.can_channel,
+        state_source=args.state_source, max_wall_s=args.max_wall, quiet=args.quiet,
+    )
+    if args.json:
+        print(json.dumps(summary, indent=1))
+    elif args.start:
+        _print_summary(summary)
+    return 0 if summary["completed"] or not args.start else 1
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    """SITL and companion as two processes over UDP, in lockstep: the paper's mission, its results."""
+    from companion.process import run_demo
+
+    summary = run_demo(model=args.model, scenario=args.scenario, mission=args.mission, out_dir=args.out,
+                       transport=args.transport, quiet=args.json)
+    if args.json:
+        print(json.dumps(summary, indent=1))
+    else:
+        _print_summary(summary)
+        print(f"  over UDP in lockstep ({args.transport}): {summary['sim_time_s']:.0f} s of mission in "
+              f"{summary['wall_s']:.1f} s wall ({summary['realtime_factor']:.0f}x real time)")
+        print(f"logs and figures in {args.out}/")
+    return 0 if summary["completed"] else 1
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -149,16 +179,47 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mission", default="paper", help="mission name or file (default paper)")
     p.add_argument("--horizon", type=int, help="override N")
     p.add_argument("--qp-backend", help="override the QP backend")
+    p.add_argument("--encoding", default="none",
+                   choices=["none", "rc_override", "manual_control", "can_array", "can_raw"],
+                   help="quantise each command as this transport does (default none)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--log", help="write a CSV, one row per tick")
     p.add_argument("--plots", help="write the figures (PNG) into this folder")
     p.set_defaults(func=_cmd_simulate)
 
-    p = sub.add_parser("demo", help="the paper's mission, six runs, with figures")
+    p = sub.add_parser("paper-runs", help="the paper's six runs in-process, with Figures 2-7")
     p.add_argument("--models", default="nn1,nn2")
     p.add_argument("--scenarios", default="nominal,disturbed,sway-fault")
-    p.add_argument("--out", default="runs/demo", help="folder for logs and figures")
+    p.add_argument("--out", default="runs/paper", help="folder for logs and figures")
     p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_paper_runs)
+
+    p = sub.add_parser("run", help="the companion process: NMPC against a vehicle over MAVLink")
+    p.add_argument("--config", help="companion settings (default config/companion.toml)")
+    p.add_argument("--vehicle", help="the vehicle's MAVLink UDP address HOST:PORT (overrides the config)")
+    p.add_argument("--model", default="nn1", help="nn1, nn2, nn1-large, nn2-large or a model file")
+    p.add_argument("--mission", default="paper", help="mission name or file (default paper)")
+    p.add_argument("--start", action="store_true", help="arm, set MANUAL and start the mission at once")
+    p.add_argument("--transport", help="rc_override, manual_control, can_array or can_raw")
+    p.add_argument("--state-source", choices=["odometry", "local_position"], help="override the state source")
+    p.add_argument("--can-interface", help="python-can interface for can_* (socketcan, virtual, ...)")
+    p.add_argument("--can-channel", help="CAN channel (can0, ...)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="the vehicle's clock waits for us (a lockstep SITL): one command per sample, no deadline")
+    p.add_argument("--log", help="CSV, one row per tick (written as it goes)")
+    p.add_argument("--summary", help="write the run's summary (JSON) here at the end")
+    p.add_argument("--max-wall", type=float, help="stop after this many seconds of wall clock")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("demo", help="SITL + companion over UDP in lockstep: the paper's mission")
+    p.add_argument("--model", default="nn1")
+    p.add_argument("--scenario", default="disturbed")
+    p.add_argument("--mission", default="paper")
+    p.add_argument("--transport", default="rc_override", help="rc_override or manual_control")
+    p.add_argument("--out", default="runs/demo", help="folder for logs and figures")
+    p.add_argument("--json", action="store_true", help="print the same JSON as simulate --json")
     p.set_defaults(func=_cmd_demo)
     return parser
 

@@ -97,7 +97,8 @@ def model_from_dict(data: Any, path: str | Path = "<model>") -> ModelFile:
     if data.get("format") != FORMAT:
         raise ModelFileError(path, f"not a model file of this project (format {data.get('format')!r})")
     if data.get("version") != VERSION:
-        raise ModelFileError(path, f"incompatible model file version {data.get('version')!r}; this build reads {VERSION}")
+        raise ModelFileError(path, f"incompatible model file version {data.get('version')!r}; "
+                                   f"this build reads {VERSION}")
     for key in ("name", "T", "hidden", "weights", "sha256", "meta"):
         if key not in data:
             raise ModelFileError(path, f"missing field {key!r}")

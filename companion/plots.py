@@ -18,12 +18,12 @@ def _plt():
     return plt
 
 
-def plot_run(log: SimLog, summary: dict, params, out_dir: str | Path) -> list[Path]:
+def plot_run(log: SimLog, summary: dict, params, out_dir: str | Path, tag: str | None = None) -> list[Path]:
     """Figures 2 (3D path), 3/6 (states and thrusts) and 4/5 (per-axis errors) of one run."""
     plt = _plt()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    tag = f"{summary['model']}-{summary['scenario']}"
+    tag = tag or f"{summary['model']}-{summary['scenario']}"
     t = log.column("t")
     pos = np.column_stack([log.column(c) for c in ("x", "y", "z")])
     ref = np.column_stack([log.column(c) for c in ("x_ref", "y_ref", "z_ref")])
@@ -46,7 +46,7 @@ def plot_run(log: SimLog, summary: dict, params, out_dir: str | Path) -> list[Pa
     for i, c in enumerate("xyz"):
         axes[0].plot(t, pos[:, i], label=c)
     axes[0].set_ylabel("position [m]")
-    for i, (c, lim) in enumerate(zip(("u", "v", "w", "r"), params.speed_limits, strict=True)):
+    for c, lim in zip(("u", "v", "w", "r"), params.speed_limits, strict=True):
         line, = axes[1].plot(t, log.column(c), label=c)
         axes[1].axhline(lim, color=line.get_color(), ls=":", lw=0.8)
         axes[1].axhline(-lim, color=line.get_color(), ls=":", lw=0.8)

@@ -60,8 +60,15 @@ def simulate(
     qp_backend: str | None = None,
     progress=None,
     phases: int | None = None,
+    encoding: str = "none",
 ) -> tuple[dict[str, Any], SimLog]:
-    """Run the mission; returns the summary (the ``--json`` object) and the per-tick log."""
+    """Run the mission; returns the summary (the ``--json`` object) and the per-tick log.
+
+    ``encoding``: pass each command through a transport's encoding first (``rc_override``,
+    ``manual_control``, ``can_array``, ``can_raw``), to see what its quantisation does.
+    """
+    from companion.link.thrust import round_trip
+
     params = load_vehicle()
     model = load_dt_model(model_name, params)
     ctrl = load_controller(Path(model_name).stem, horizon=horizon, qp_backend=qp_backend)
@@ -93,7 +100,7 @@ def simulate(
             break
         if t >= max_time_s:
             break
-        step = plant.step(out.tau, T)
+        step = plant.step(round_trip(out.tau, encoding, params.full_scale_array), T)
         res = out.result
         rows.append(
             [t, out.phase, *x, *step.tau_applied, *step.disturbance, *out.reference[:4], *out.d_hat,
@@ -105,6 +112,7 @@ def simulate(
     log = SimLog(rows)
     summary = summarize(log, mis, params, model_name, scen.name, completed, ctrl.nmpc.qp_backend, T)
     summary["horizon"] = ctrl.nmpc.horizon
+    summary["encoding"] = encoding
     return summary, log
 
 

@@ -1,8 +1,10 @@
 """The SITL plant: the accurate model of eq. (3) with the scenario's disturbance and thruster faults.
 
 The boundary is two plain things, as in ArduPilot's SITL: the thrust demand in, the state out.
-The plant integrates with fixed-step RK4 (default h = 0.02 s, within 1e-5 of solve_ivp over a 1 s
-step, worst seen 3e-6; see tests), holding the demand over each call and the disturbance over each substep.
+The plant integrates with fixed-step RK4 (default h = 1/64 s, within 1e-5 of solve_ivp over a 1 s
+step; see tests), holding the demand over each call and the disturbance over each substep. 1/64 s
+divides every control period and state interval used here exactly (1 s, 0.25 s, 0.125 s), so the
+in-process simulation and the SITL integrate on the same grid and give the same plant trajectory.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ class Plant:
     params: VehicleParams
     disturbance: Disturbance = field(default_factory=Disturbance)
     faults: tuple[ThrusterFault, ...] = ()
-    h: float = 0.02
+    h: float = 1.0 / 64.0
     x0: np.ndarray = field(default_factory=lambda: np.zeros(8))
 
     def __post_init__(self) -> None:
@@ -52,11 +54,13 @@ class Plant:
         n = substeps(duration, self.h)
         h = duration / n
         d_sum = np.zeros(4)
-        tau_now = apply_faults(demand, self.faults, self.t)
-        for _ in range(n):
-            d = self.disturbance(self.t)
-            tau_now = apply_faults(demand, self.faults, self.t)
+        t0 = self.t
+        tau_now = apply_faults(demand, self.faults, t0)
+        for i in range(n):
+            t = t0 + i * h  # from the step's start, so the clock does not drift over long runs
+            d = self.disturbance(t)
+            tau_now = apply_faults(demand, self.faults, t)
             self.x = rk4_step(self.dynamics, self.x, tau_now + d, h)
-            self.t += h
             d_sum += d
+        self.t = t0 + duration
         return PlantStep(tau_now, d_sum / n)

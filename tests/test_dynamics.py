@@ -38,13 +38,13 @@ def test_jacobian_against_finite_differences(dyn, params):
 
 
 def test_fixed_step_rk4_matches_accurate(dyn, params):
-    """The SITL's fixed-step integrator (h = 0.02 s) against solve_ivp over 1 s steps."""
+    """The SITL's fixed-step integrator (h = 1/64 s) against solve_ivp over 1 s steps."""
     rng = np.random.default_rng(1)
     x, tau = random_states(rng, 25, params)
     worst = 0.0
     for xi, ti in zip(x, tau):
         ref = integrate_accurate(dyn, xi, ti, 1.0, AccurateSettings())
-        worst = max(worst, np.abs(integrate_rk4(dyn, xi, ti, 1.0, 0.02) - ref).max())
+        worst = max(worst, np.abs(integrate_rk4(dyn, xi, ti, 1.0, 1.0 / 64.0) - ref).max())
     assert worst < 1e-5, worst  # measured: 3.0e-6 (the |u|u terms are not smooth at 0)
 
 

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from companion.config import load_controller, load_mission
-from companion.core.nmpc import NMPCSettings, NNSQP, condense
+from companion.core.nmpc import NNSQP, NMPCSettings, condense
 from companion.core.qp import QPProblem, available_backends, solve
 from companion.models_io import MODELS_DIR, load_model
 from companion.sim import simulate

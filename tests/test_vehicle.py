@@ -71,4 +71,4 @@ def test_bad_toml_and_missing_file(tmp_path):
 
 def test_config_file_parses_as_documented():
     data = tomllib.loads((CONFIG_DIR / "vehicle.toml").read_text())
-    assert set(data) == {"mass", "damping", "restoring", "limits"}
+    assert set(data) == {"mass", "damping", "restoring", "limits", "command"}

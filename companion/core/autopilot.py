@@ -15,7 +15,7 @@ from companion.core.dtmodel import DTModel
 from companion.core.dynamics import Dynamics
 from companion.core.estimation import InputDisturbanceObserver
 from companion.core.mission import Mission, MissionRunner, PhaseEvent
-from companion.core.nmpc import NMPCSettings, NNSQP, SolveResult
+from companion.core.nmpc import NNSQP, NMPCSettings, SolveResult
 from companion.core.vehicle import VehicleParams
 
 
@@ -54,8 +54,28 @@ class Autopilot:
     def set_failed_axes(self, axes: set[int]) -> None:
         self.mpc.set_failed_axes(axes)
 
-    def tick(self, t: float, x: np.ndarray) -> TickOutput:
-        """Compute the thrust for the state ``x`` (8,) measured at vehicle time ``t`` [s]."""
+    def fallback(self, x: np.ndarray | None = None) -> np.ndarray:
+        """The thrust of a tick that could not solve (in time): the previous plan, shifted by one.
+
+        ``x``: the tick's state, when known and finite, so the observer's next prediction stays right.
+        """
+        tau = self.mpc.advance_plan()
+        if x is not None and np.all(np.isfinite(x)):
+            self.observer.applied(x, tau)
+        else:
+            self.observer.forget()
+        return tau
+
+    def resume(self) -> None:
+        """After a gap in the ticks (failsafe, lost samples): no stale warm start or prediction."""
+        self.mpc.reset()
+        self.observer.forget()
+
+    def tick(self, t: float, x: np.ndarray, budget_s: float | None = None) -> TickOutput:
+        """Compute the thrust for the state ``x`` (8,) measured at vehicle time ``t`` [s].
+
+        ``budget_s``: wall time the solve may take [s] (None: unbounded, as in lockstep).
+        """
         t0 = time.perf_counter()
         x = np.asarray(x, dtype=float)
         if not np.all(np.isfinite(x)):
@@ -75,7 +95,8 @@ class Autopilot:
         x_ref = runner.horizon(t, N, T, float(x[3]))
         # Feed-forward u_d: the thrust that makes the model follow the reference, less the disturbance.
         u_ref = self.dynamics.inverse(x_ref, runner.horizon_accel(t, N, T, float(x[3]))) - d_hat
-        result = self.mpc.solve(x, x_ref, d_hat, runner.kind, u_ref, self.observer.offset)
+        deadline = None if budget_s is None else t0 + budget_s
+        result = self.mpc.solve(x, x_ref, d_hat, runner.kind, u_ref, self.observer.offset, deadline)
         self.observer.applied(x, result.tau)
         ref_now = runner.reference_now(t, float(x[3]))
         return TickOutput(result.tau, ref_now, runner.index, runner.spec.name, runner.kind, d_hat,

@@ -45,6 +45,10 @@ class InputDisturbanceObserver:
         self.offset = np.zeros(3)
         self._prev = None
 
+    def forget(self) -> None:
+        """Drop the last prediction (after a gap in the ticks); the estimates are kept."""
+        self._prev = None
+
     def update(self, x: np.ndarray) -> np.ndarray:
         """Take the new measurement ``x`` (8,) and return d_hat for this tick (o_hat in ``offset``)."""
         if self._prev is not None:

@@ -52,7 +52,8 @@ def compile_expr(text: str, names: tuple[str, ...] = ("t",)) -> Callable[[Mappin
             if isinstance(node.op, ast.USub):
                 return lambda env: -inner(env)
             return inner
-        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in FUNCTIONS and not node.keywords:
+        if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in FUNCTIONS
+                and not node.keywords):
             fn = FUNCTIONS[node.func.id]
             args = [build(a) for a in node.args]
             return lambda env: fn(*[a(env) for a in args])

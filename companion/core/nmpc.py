@@ -91,7 +91,8 @@ class SolveResult:
         plan: the whole input sequence (N, 4) (tau only; d_hat excluded).
         predicted: the model's predicted states (N+1, 8) under the plan.
         iterations: QP solves.
-        status: ``converged``, ``max_iterations``, ``trust_region`` or ``restoring`` (still infeasible).
+        status: ``converged``, ``max_iterations``, ``trust_region``, ``deadline`` (stopped early, best
+            feasible iterate) or ``restoring`` (still infeasible).
         violation: the plan's worst predicted excess over the backed-off velocity box.
         cost: cost (7) of the plan.
     """
@@ -143,6 +144,14 @@ class NNSQP:
         """Forget the warm start (the next tick starts from a feasible initial sequence)."""
         self._plan = None
 
+    def advance_plan(self) -> np.ndarray:
+        """A tick without a solve (fallback): shift the plan and return its first input (zero if none)."""
+        shifted = self.shifted_plan()
+        if shifted is None:
+            return np.zeros(4)
+        self._plan = shifted
+        return np.clip(shifted[0], -self.params.thrust_limit_array, self.params.thrust_limit_array)
+
     def shifted_plan(self) -> np.ndarray | None:
         """Step (i) of Algorithm 2: the previous plan shifted by one, its last input repeated."""
         if self._plan is None:
@@ -158,6 +167,7 @@ class NNSQP:
         kind: str = "trajectory",
         u_ref: np.ndarray | None = None,
         offset: np.ndarray | None = None,
+        deadline: float | None = None,
     ) -> SolveResult:
         """One tick.
 
@@ -169,6 +179,9 @@ class NNSQP:
             u_ref: desired thrust u_d (N, 4) of cost (7); zero when omitted.
             offset: estimated bias (3,) of the model's position increment per step [m]; positions
                 do not feed back into the dynamics, so it shifts x(k+i) by i * offset.
+            deadline: ``time.perf_counter()`` value by which to return; the SQP stops before an
+                iteration that would not finish in time (judged by the slowest one so far) and returns
+                its best feasible iterate (status ``deadline``). None: no deadline.
         """
         s = self.settings
         N = s.horizon
@@ -227,7 +240,9 @@ class NNSQP:
         q_flat = np.tile(self.q, N)
         vel_rows = (np.arange(N)[:, None] * NX + np.arange(4, 8)[None, :]).ravel()
 
-        while iterations < s.max_iterations:
+        slowest = 0.0  # the longest QP iteration so far [s]
+        out_of_time = False
+        while iterations < s.max_iterations and not out_of_time:
             t0 = time.perf_counter()
             A, B, _ = self.model.linearize(X[:-1], full(U))
             t1 = time.perf_counter()
@@ -246,6 +261,11 @@ class NNSQP:
 
             accepted_any = False
             while iterations < s.max_iterations:
+                t_it = time.perf_counter()
+                if deadline is not None and iterations > 0 and t_it + slowest > deadline:
+                    out_of_time = True
+                    status = "deadline"
+                    break
                 iterations += 1
                 tr = delta * scale
                 prob = QPProblem(
@@ -273,6 +293,7 @@ class NNSQP:
                 U_c = np.clip(U + step.reshape(N, m), -lim, lim)
                 X_c = rollout(U_c)
                 viol_c, J_c = violation(X_c), cost(X_c, U_c)
+                slowest = max(slowest, time.perf_counter() - t_it)
                 if viol <= FEAS_TOL:
                     ok = viol_c <= FEAS_TOL and J_c < J
                 else:  # feasibility restoration
@@ -285,11 +306,13 @@ class NNSQP:
                 delta *= s.trust_shrink
                 if delta < s.trust_min:
                     break
+            if out_of_time:
+                break
             if status == "converged" or not accepted_any:
                 if not accepted_any and status != "converged":
                     status = "trust_region" if delta < s.trust_min or iterations < s.max_iterations else status
                 break
-        if viol > FEAS_TOL:
+        if viol > FEAS_TOL and status != "deadline":
             status = "restoring"
         plan = np.zeros((N, 4))
         plan[:, act] = U

@@ -114,7 +114,8 @@ class Section:
             raise self.error(name, f"expected true or false, got {value!r}")
         return value
 
-    def vector(self, name: str, length: int, default: Any = ..., *, nonnegative: bool = False) -> tuple[float, ...]:
+    def vector(self, name: str, length: int, default: Any = ..., *, nonnegative: bool = False,
+               positive: bool = False) -> tuple[float, ...]:
         value = self.raw(name, default)
         if not isinstance(value, (list, tuple)) or len(value) != length:
             raise self.error(name, f"expected a list of {length} numbers, got {value!r}")
@@ -124,6 +125,8 @@ class Section:
                 raise self.error(name, f"element {i} must be a finite number, got {item!r}")
             if nonnegative and item < 0:
                 raise self.error(name, f"element {i} must be >= 0, got {item!r}")
+            if positive and item <= 0:
+                raise self.error(name, f"element {i} must be > 0, got {item!r}")
             out.append(float(item))
         return tuple(out)
 

@@ -30,6 +30,8 @@ class VehicleParams:
         buoyancy: B in [N].
         speed_limits: (u_max, v_max, w_max, r_max) of (4b) in [m/s, m/s, m/s, rad/s].
         thrust_limits: (tau_X, tau_Y, tau_Z, tau_N) maxima of (4a) in [N, N, N, N m].
+        full_scale: the generalised force of a full-scale normalised demand (+-1: PWM 1100/1900 µs,
+            MANUAL_CONTROL +-1000) per axis, [N, N, N, N m]; ``None`` means the thrust limits.
     """
 
     mass: tuple[float, float, float, float]
@@ -39,6 +41,7 @@ class VehicleParams:
     buoyancy: float
     speed_limits: tuple[float, float, float, float]
     thrust_limits: tuple[float, float, float, float]
+    full_scale: tuple[float, float, float, float] | None = None
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], source: str = "<vehicle>") -> VehicleParams:
@@ -67,8 +70,13 @@ class VehicleParams:
         thrusts = tuple(thrust.number(k, positive=True) for k in ("x", "y", "z", "n"))
         thrust.done()
         limits.done()
+        full_scale = None
+        if root.has("command"):
+            command = root.section("command")
+            full_scale = tuple(command.vector("full_scale", 4, positive=True))
+            command.done()
         root.done()
-        return cls(masses, linear, quadratic, weight, buoyancy, speeds, thrusts)  # type: ignore[arg-type]
+        return cls(masses, linear, quadratic, weight, buoyancy, speeds, thrusts, full_scale)  # type: ignore[arg-type]
 
     # Arrays used by the dynamics (fresh read-only copies keep the object immutable).
     @property
@@ -90,6 +98,10 @@ class VehicleParams:
     @property
     def thrust_limit_array(self) -> np.ndarray:
         return _ro(self.thrust_limits)
+
+    @property
+    def full_scale_array(self) -> np.ndarray:
+        return _ro(self.full_scale if self.full_scale is not None else self.thrust_limits)
 
 
 def _ro(values: tuple[float, ...]) -> np.ndarray:

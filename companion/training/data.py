@@ -76,7 +76,7 @@ def generate(
     n: int,
     T: float,
     seed: int,
-    settings: AccurateSettings = AccurateSettings(),
+    settings: AccurateSettings = AccurateSettings(),  # noqa: B008 - frozen, immutable
     workers: int | None = None,
     progress: Callable[[int], None] | None = None,
     chunk: int = 100,

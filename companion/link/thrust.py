@@ -1,0 +1,131 @@
+"""Thrust demand encodings: generalised force <-> the normalised axis demands vehicles take.
+
+Pure functions, no I/O, shared by the companion (encoding) and the SITL (decoding). The mapping is
+linear per axis: a normalised demand n in [-1, 1] is the force ``n * full_scale`` (config/vehicle.toml
+``[command] full_scale``, by default Table 1's limits). Signs follow ArduSub: x forward, y right,
+r clockwise seen from above (psi grows), and throttle / z *up*, so a heave force positive down is a
+throttle below neutral.
+
+- RC_CHANNELS_OVERRIDE: ch5 forward, ch6 lateral, ch3 throttle, ch4 yaw; ``1500 + 400 n`` us, rounded to
+  1 us (ch3: ``1500 - 400 n``). One microsecond is 1/400 of full scale.
+- MANUAL_CONTROL: x, y, r = ``1000 n``; z = ``500 - 500 n`` in 0..1000 (ArduSub's reading of z).
+- DroneCAN esc.RawCommand: ``8191 n`` as int14 per axis (actuator order X, Y, Z, N).
+- DroneCAN actuator.ArrayCommand: the force itself (command_type 2, N / N m) as float16.
+
+Every encoder maps a non-finite demand to neutral and saturates at full scale, so no input can make
+an out-of-range command.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+PWM_NEUTRAL = 1500
+PWM_SPAN = 400
+PWM_MIN, PWM_MAX = 1100, 1900
+#: RC channel (1-based) of each axis X, Y, Z, N and its sign (throttle is up).
+RC_CHANNELS = (5, 6, 3, 4)
+RC_SIGNS = (1.0, 1.0, -1.0, 1.0)
+MANUAL_SPAN = 1000
+RAW_SPAN = 8191
+RC_IGNORE = 65535  # UINT16_MAX: leave this channel as it is
+RC_RELEASE = 0  # hand the channel back (neutral here)
+
+
+def normalise(tau: np.ndarray, full_scale: np.ndarray) -> np.ndarray:
+    """Force [N, N, N, N m] -> demand in [-1, 1]; non-finite entries become 0 (neutral)."""
+    tau = np.asarray(tau, dtype=float)
+    n = np.where(np.isfinite(tau), tau, 0.0) / np.asarray(full_scale, dtype=float)
+    return np.clip(n, -1.0, 1.0)
+
+
+def denormalise(n: np.ndarray, full_scale: np.ndarray) -> np.ndarray:
+    n = np.asarray(n, dtype=float)
+    return np.clip(np.where(np.isfinite(n), n, 0.0), -1.0, 1.0) * np.asarray(full_scale, dtype=float)
+
+
+# ----- RC_CHANNELS_OVERRIDE --------------------------------------------------------------------
+def to_rc_channels(n: np.ndarray) -> list[int]:
+    """Demand (4,) -> the 18 channel fields of RC_CHANNELS_OVERRIDE (unused ones: ignore)."""
+    chans = [RC_IGNORE] * 18
+    for axis, (ch, sign) in enumerate(zip(RC_CHANNELS, RC_SIGNS)):
+        value = float(n[axis]) if np.isfinite(n[axis]) else 0.0
+        pwm = int(round(PWM_NEUTRAL + sign * PWM_SPAN * max(-1.0, min(1.0, value))))
+        chans[ch - 1] = max(PWM_MIN, min(PWM_MAX, pwm))
+    chans[0] = chans[1] = PWM_NEUTRAL  # pitch, roll: neutral (a 4-DOF vehicle)
+    return chans
+
+
+def from_rc_channels(chans: list[int], previous: np.ndarray) -> np.ndarray:
+    """Channel fields -> demand; ``65535`` keeps the previous value, ``0`` releases to neutral."""
+    out = np.array(previous, dtype=float)
+    for axis, (ch, sign) in enumerate(zip(RC_CHANNELS, RC_SIGNS)):
+        if ch - 1 >= len(chans):
+            continue
+        pwm = chans[ch - 1]
+        if pwm == RC_IGNORE:
+            continue
+        if pwm == RC_RELEASE:
+            out[axis] = 0.0
+            continue
+        pwm = max(PWM_MIN, min(PWM_MAX, int(pwm)))
+        out[axis] = sign * (pwm - PWM_NEUTRAL) / PWM_SPAN
+    return out
+
+
+# ----- MANUAL_CONTROL ---------------------------------------------------------------------------
+def to_manual_control(n: np.ndarray) -> tuple[int, int, int, int]:
+    """Demand -> (x, y, z, r) of MANUAL_CONTROL."""
+    v = [float(a) if np.isfinite(a) else 0.0 for a in n]
+    v = [max(-1.0, min(1.0, a)) for a in v]
+    return (int(round(MANUAL_SPAN * v[0])), int(round(MANUAL_SPAN * v[1])),
+            int(round(500 - 500 * v[2])), int(round(MANUAL_SPAN * v[3])))
+
+
+def from_manual_control(x: int, y: int, z: int, r: int) -> np.ndarray:
+    return np.clip(np.array([x / MANUAL_SPAN, y / MANUAL_SPAN, (500 - z) / 500.0, r / MANUAL_SPAN]), -1.0, 1.0)
+
+
+# ----- DroneCAN -----------------------------------------------------------------------------------
+def to_raw_command(n: np.ndarray) -> list[int]:
+    return [int(round(RAW_SPAN * (max(-1.0, min(1.0, float(a))) if np.isfinite(a) else 0.0))) for a in n]
+
+
+def from_raw_command(cmd: list[int]) -> np.ndarray:
+    out = np.zeros(4)
+    for i, c in enumerate(cmd[:4]):
+        out[i] = max(-1.0, min(1.0, c / RAW_SPAN))
+    return out
+
+
+def quantisation(full_scale: np.ndarray) -> dict[str, list[float]]:
+    """The force of one step of each encoding, per axis [N, N, N, N m]."""
+    fs = np.asarray(full_scale, dtype=float)
+    return {
+        "rc_override": (fs / PWM_SPAN).tolist(),
+        "manual_control": (fs / MANUAL_SPAN).tolist(),
+        "can_raw": (fs / RAW_SPAN).tolist(),
+        "can_array": (fs * 2.0**-11).tolist(),  # float16: 11 significant bits, worst case at full scale
+    }
+
+
+ENCODINGS = ("none", "rc_override", "manual_control", "can_array", "can_raw")
+
+
+def round_trip(tau: np.ndarray, encoding: str, full_scale: np.ndarray) -> np.ndarray:
+    """The force the vehicle applies for ``tau`` sent with ``encoding`` (quantised, saturated)."""
+    fs = np.asarray(full_scale, dtype=float)
+    if encoding == "none":
+        return np.asarray(tau, dtype=float)
+    n = normalise(tau, fs)
+    if encoding == "rc_override":
+        back = from_rc_channels(to_rc_channels(n), np.zeros(4))
+    elif encoding == "manual_control":
+        back = from_manual_control(*to_manual_control(n))
+    elif encoding == "can_raw":
+        back = from_raw_command(to_raw_command(n))
+    elif encoding == "can_array":
+        return (n * fs).astype(np.float16).astype(float)
+    else:
+        raise ValueError(f"unknown encoding {encoding!r}; known: {', '.join(ENCODINGS)}")
+    return denormalise(back, fs)

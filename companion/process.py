@@ -1,0 +1,255 @@
+"""``companion run`` (the process on the vehicle) and ``companion demo`` (SITL + companion over UDP).
+
+The demo starts the SITL and the companion as two separate processes on loopback, in lockstep, runs
+the mission, merges the companion's tick log with the SITL's truth (the disturbance it applied) and
+summarises it exactly as ``companion simulate`` does. It stops what it started, also on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.sim import LOG_COLUMNS, SimLog, summarize
+
+
+# ----- companion run ------------------------------------------------------------------------------
+def run_companion(
+    model: str = "nn1",
+    mission: str = "paper",
+    config: str | None = None,
+    vehicle: str | None = None,
+    transport: str | None = None,
+    lockstep: bool = False,
+    start: bool = True,
+    log_path: str | None = None,
+    summary_path: str | None = None,
+    can_interface: str | None = None,
+    can_channel: str | None = None,
+    state_source: str | None = None,
+    max_wall_s: float | None = None,
+    quiet: bool = False,
+) -> dict[str, Any]:
+    """Fly ``mission`` with ``model`` against the vehicle; returns the run's summary."""
+    from dataclasses import replace
+
+    from companion.config import load_controller, load_mission, load_vehicle
+    from companion.core.autopilot import Autopilot
+    from companion.link.mavlink import parse_address
+    from companion.runtime import Companion, load_companion_config
+    from companion.sim import load_dt_model
+
+    params = load_vehicle()
+    dt_model = load_dt_model(model, params)
+    ctrl = load_controller(Path(model).stem)
+    mis = load_mission(mission)
+    cfg = load_companion_config(config, transport=transport, lockstep=lockstep or None,
+                                vehicle_address=parse_address(vehicle) if vehicle else None,
+                                state_source=state_source)
+    if can_interface or can_channel:
+        cfg = replace(cfg, can=replace(cfg.can, interface=can_interface or cfg.can.interface,
+                                       channel=can_channel or cfg.can.channel))
+    ap = Autopilot(dt_model, params, ctrl.nmpc, mis, ctrl.observer_gain, ctrl.observer_bound)
+    rows: list[list[Any]] = []
+    writer = _LogWriter(log_path) if log_path else None
+
+    def log(sample, out, tau_applied, solve_ms) -> None:
+        res = out.result
+        row = [sample.t, out.phase, *sample.x, *tau_applied, *([float("nan")] * 4), *out.reference[:4],
+               *out.d_hat, solve_ms, res.iterations if res else 0, res.status if res else "none"]
+        rows.append(row)
+        if writer is not None:
+            writer.write(row)
+
+    def progress(t: float, phase: str) -> None:
+        if not quiet:
+            print(f"companion: t = {t:7.1f} s  {phase}", file=sys.stderr, flush=True)
+
+    comp = Companion(cfg, ap, params.full_scale_array, log=log, progress=progress)
+
+    def on_signal(signum, _frame) -> None:
+        comp.stop()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)} \
+        if threading.current_thread() is threading.main_thread() else {}
+    wall0 = time.monotonic()
+    try:
+        completed = comp.run(start=start, max_wall_s=max_wall_s)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        if writer is not None:
+            writer.close()
+    summary = summarize(SimLog(rows), mis, params, model, "vehicle", completed, ctrl.nmpc.qp_backend, dt_model.T)
+    summary.update(
+        horizon=ctrl.nmpc.horizon,
+        transport="udp",
+        output=cfg.transport,
+        lockstep=cfg.lockstep,
+        wall_s=time.monotonic() - wall0,
+        counters=vars(comp.counters),
+        link={"rx_messages": comp.ep.stats.rx_messages, "rx_bad": comp.ep.stats.rx_bad,
+              "tx_messages": comp.ep.stats.tx_messages},
+        events=[e["text"] for e in comp.events],
+    )
+    if summary_path:
+        Path(summary_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(summary_path).write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+class _LogWriter:
+    """The tick log, written as it goes (flushed every 20 rows), so a killed run keeps its data."""
+
+    def __init__(self, path: str | Path) -> None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        self.fh = open(path, "w", newline="")  # noqa: SIM115 - closed in close()
+        self.w = csv.writer(self.fh)
+        self.w.writerow(LOG_COLUMNS)
+        self.n = 0
+
+    def write(self, row: list[Any]) -> None:
+        self.w.writerow([f"{v:.9g}" if isinstance(v, float) else v for v in row])
+        self.n += 1
+        if self.n % 20 == 0:
+            self.fh.flush()
+
+    def close(self) -> None:
+        self.fh.close()
+
+
+def read_log(path: str | Path) -> SimLog:
+    """A CSV written by ``--log`` back into a :class:`SimLog`."""
+    rows = []
+    with open(path, newline="") as fh:
+        r = csv.reader(fh)
+        header = next(r)
+        if header[: len(LOG_COLUMNS)] != LOG_COLUMNS:
+            raise ValueError(f"{path}: not a tick log (columns {header[:5]}...)")
+        for line in r:
+            row: list[Any] = []
+            for name, v in zip(LOG_COLUMNS, line):
+                row.append(v if name == "status" else (int(v) if name in ("phase", "sqp_iters") else float(v)))
+            rows.append(row)
+    return SimLog(rows)
+
+
+def merge_truth(log: SimLog, sitl_csv: str | Path, T: float) -> SimLog:
+    """Fill the tick log's disturbance and applied-thrust columns from the SITL's plant log."""
+    data = np.genfromtxt(sitl_csv, delimiter=",", names=True)
+    if data.size == 0:
+        return log
+    data = np.atleast_1d(data)
+    t0 = data["t0"]
+    i_d = [LOG_COLUMNS.index(c) for c in ("d_x", "d_y", "d_z", "d_n")]
+    i_tau = [LOG_COLUMNS.index(c) for c in ("tau_x", "tau_y", "tau_z", "tau_n")]
+    for row in log.rows:
+        t = row[0]
+        sel = (t0 >= t - 1e-7) & (t0 < t + T - 1e-7)
+        if not sel.any():
+            continue
+        w = data["t1"][sel] - t0[sel]
+        for j, c in zip(i_d, ("d_x", "d_y", "d_z", "d_n")):
+            row[j] = float(np.sum(data[c][sel] * w) / np.sum(w))
+        last = np.flatnonzero(sel)[-1]
+        for j, c in zip(i_tau, ("tau_x", "tau_y", "tau_z", "tau_n")):
+            row[j] = float(data[c][last])
+    return log
+
+
+# ----- companion demo -----------------------------------------------------------------------------
+def _python() -> list[str]:
+    return [sys.executable, "-u", "-m"]
+
+
+def start_sitl(args: list[str], env: dict[str, str] | None = None, timeout_s: float = 60.0):
+    """Start ``sitl run ARGS`` (with ``--port 0``); returns (process, (host, port))."""
+    proc = subprocess.Popen(_python() + ["sitl.cli", "run", "--port", "0", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        line = proc.stdout.readline()
+        if not line:
+            if proc.poll() is not None:
+                raise RuntimeError(f"sitl exited ({proc.returncode}): {proc.stderr.read()[-2000:]}")
+            continue
+        try:
+            msg = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if msg.get("event") == "ready":
+            return proc, (msg["address"][0], int(msg["address"][1]))
+    stop_process(proc)
+    raise RuntimeError("sitl did not report ready")
+
+
+def stop_process(proc: subprocess.Popen | None, timeout_s: float = 10.0) -> None:
+    if proc is None or proc.poll() is not None:
+        return
+    try:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=5)
+    except ProcessLookupError:
+        pass
+
+
+def run_demo(model: str = "nn1", scenario: str = "disturbed", mission: str = "paper", out_dir: str = "runs/demo",
+             transport: str = "rc_override", plots: bool = True, quiet: bool = False,
+             timeout_s: float = 3600.0) -> dict[str, Any]:
+    """SITL and companion as two processes over UDP in lockstep; returns the ``simulate`` summary."""
+    from companion.config import load_mission, load_vehicle
+    from companion.sim import load_dt_model
+    from sitl.scenario import load_scenario
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tag = f"{Path(model).stem}-{scenario}-udp"
+    sitl_log, comp_log, comp_summary = out / f"{tag}-sitl.csv", out / f"{tag}.csv", out / f"{tag}-companion.json"
+    scen = load_scenario(scenario)
+    params = load_vehicle()
+    mis = load_mission(mission)
+    T = load_dt_model(model, params).T
+    wall0 = time.monotonic()
+    sitl = comp = None
+    try:
+        sitl, (host, port) = start_sitl(["--scenario", scenario, "--mission", mission, "--lockstep",
+                                         "--log", str(sitl_log)])
+        cmd = _python() + ["companion.cli", "run", "--vehicle", f"{host}:{port}", "--model", model,
+                           "--mission", mission, "--start", "--lockstep", "--transport", transport,
+                           "--log", str(comp_log), "--summary", str(comp_summary)]
+        if quiet:
+            cmd.append("--quiet")
+        comp = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=None, start_new_session=True)
+        comp.wait(timeout=timeout_s)
+    finally:
+        stop_process(comp)
+        stop_process(sitl)
+    wall = time.monotonic() - wall0
+    if not comp_summary.exists():
+        raise RuntimeError(f"the companion wrote no summary (exit {comp.returncode if comp else None})")
+    csum = json.loads(comp_summary.read_text())
+    log = merge_truth(read_log(comp_log), sitl_log, T)
+    summary = summarize(log, mis, params, model, scen.name, csum["completed"], csum["qp_solver"], T)
+    summary.update(horizon=csum.get("horizon"), transport="udp", output=transport, lockstep=True, wall_s=wall,
+                   realtime_factor=summary["sim_time_s"] / wall if wall > 0 else None,
+                   counters=csum.get("counters"), events=csum.get("events"))
+    if plots:
+        from companion.plots import plot_run
+        from companion.sim import write_log
+
+        write_log(comp_log, log)  # with the truth merged in
+        plot_run(log, summary, params, out, tag=tag)
+    return summary

@@ -1,0 +1,104 @@
+"""The ``sitl`` command line: ``sitl run`` serves a simulated vehicle over MAVLink/UDP.
+
+On start it prints one JSON line ``{"event": "ready", "address": [host, port], ...}`` on stdout (the
+port is the one bound, useful with ``--port 0``); on exit one ``{"event": "stopped", ...}`` line.
+SIGINT and SIGTERM stop it cleanly (the log is flushed and closed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+from collections.abc import Sequence
+
+import numpy as np
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from companion.config import load_mission, load_vehicle
+    from companion.core.schema import ConfigError
+    from companion.link.mavlink import parse_address
+    from sitl.scenario import load_scenario
+    from sitl.vehicle import SitlOptions, SitlVehicle
+
+    try:
+        params = load_vehicle(args.vehicle)
+        scenario = load_scenario(args.scenario)
+        initial = np.zeros(8)
+        if args.mission:
+            mission = load_mission(args.mission)
+            initial[:3] = mission.start_position
+            initial[3] = mission.start_yaw
+        if args.initial:
+            values = [float(v) for v in args.initial.split(",")]
+            if len(values) != 4 or not np.all(np.isfinite(values)):
+                raise ValueError("--initial takes four finite numbers x,y,z,psi")
+            initial[:4] = values
+        out = tuple(parse_address(a) for a in args.out)
+        gcs = (args.gcs_sysid, args.gcs_sysid_hi or args.gcs_sysid)
+    except (ConfigError, ValueError) as exc:
+        print(f"sitl: {exc}", file=sys.stderr)
+        return 2
+    can = None
+    if args.can_interface:
+        from companion.link.can import CanInput, CanSettings
+
+        can = CanInput(CanSettings(args.can_interface, args.can_channel, node_id=args.can_node_id),
+                       params.full_scale_array)
+    opts = SitlOptions(bind=(args.bind, args.port), out=out, system_id=args.sysid, lockstep=args.lockstep,
+                       speedup=args.speedup, initial=initial, log_path=args.log, gcs_sysid=gcs)
+    try:
+        vehicle = SitlVehicle(params, scenario, opts, can=can)
+    except OSError as exc:
+        print(f"sitl: cannot bind {args.bind}:{args.port}: {exc}", file=sys.stderr)
+        return 2
+
+    def on_signal(signum, _frame) -> None:
+        vehicle.stop()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    print(json.dumps({"event": "ready", "address": list(vehicle.ep.address), "lockstep": args.lockstep,
+                      "scenario": scenario.name, "speedup": args.speedup}), flush=True)
+    vehicle.run(until_s=args.until)
+    print(json.dumps({"event": "stopped", "sim_time_s": vehicle.t, "commands": vehicle.commands,
+                      "rx_bad": vehicle.ep.stats.rx_bad, "ignored": vehicle.rx_ignored}), flush=True)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="sitl", description="Simulated AUV (ArduSub-like) over MAVLink 2 / UDP")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    run = sub.add_parser("run", help="serve a simulated vehicle")
+    run.add_argument("--scenario", default="nominal", help="config/scenarios name or file (default nominal)")
+    run.add_argument("--vehicle", default=None, help="vehicle.toml (default config/vehicle.toml)")
+    run.add_argument("--bind", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    run.add_argument("--port", type=int, default=14560, help="UDP port (default 14560; 0 picks a free one)")
+    run.add_argument("--out", action="append", default=[], metavar="HOST:PORT",
+                     help="also send to this address from the start (repeatable), e.g. a ground station")
+    run.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
+    run.add_argument("--gcs-sysid", type=int, default=255, help="MAV_GCS_SYSID (default 255)")
+    run.add_argument("--gcs-sysid-hi", type=int, default=None, help="MAV_GCS_SYSID_HI (default = --gcs-sysid)")
+    run.add_argument("--lockstep", action="store_true", help="advance only as the controller answers")
+    run.add_argument("--speedup", type=float, default=1.0, help="real-time factor (default 1)")
+    run.add_argument("--mission", default=None, help="start where this mission starts")
+    run.add_argument("--initial", default=None, help="initial x,y,z,psi [m, m, m, rad]")
+    run.add_argument("--log", default=None, help="CSV of every plant step (the truth)")
+    run.add_argument("--until", type=float, default=None, help="stop at this vehicle time [s]")
+    run.add_argument("--can-interface", default=None,
+                     help="also take thrust from DroneCAN on this python-can interface")
+    run.add_argument("--can-channel", default="can0")
+    run.add_argument("--can-node-id", type=int, default=10)
+    run.set_defaults(func=_cmd_run)
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

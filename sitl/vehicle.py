@@ -1,0 +1,526 @@
+"""The SITL vehicle's MAVLink face: an ArduSub-like submarine over MAVLink 2 / UDP.
+
+What it does, as ArduSub does it (see docs/mavlink.md for the full mapping):
+
+- HEARTBEAT at 1 Hz (wall clock) as MAV_TYPE_SUBMARINE / MAV_AUTOPILOT_ARDUPILOTMEGA with ArduSub's
+  mode numbers; arming by MAV_CMD_COMPONENT_ARM_DISARM, modes by MAV_CMD_DO_SET_MODE or SET_MODE,
+  each answered by COMMAND_ACK. Only MANUAL (19) is simulated: its thrust path is direct.
+- State out on the vehicle's clock: ATTITUDE, LOCAL_POSITION_NED, ODOMETRY (BODY_FRD velocities),
+  SYS_STATUS, SERVO_OUTPUT_RAW, ESC_INFO (failure flags) and ESC_STATUS, at the rates of
+  MAV_CMD_SET_MESSAGE_INTERVAL; MAV_CMD_REQUEST_MESSAGE sends one at once.
+- Thrust in: RC_CHANNELS_OVERRIDE and MANUAL_CONTROL (and DroneCAN commands when a CAN bus is
+  given), taken only when armed, in MANUAL, addressed to this system and sent from a system id in
+  [MAV_GCS_SYSID, MAV_GCS_SYSID_HI]; a demand not refreshed within RC_OVERRIDE_TIME falls back to
+  neutral.
+- The plant (accurate model, disturbance, faults) and run-time fault injection through SIM_*
+  parameters over the parameter protocol.
+- Routing: a message from one peer that is not addressed to this vehicle alone is forwarded to the
+  other peers, as ArduPilot routes between its links, so a ground station sees the companion.
+
+Clocks. Real time: the vehicle's clock follows the wall clock times SIM_SPEEDUP. Lockstep: after each
+state sample (ODOMETRY, or LOCAL_POSITION_NED when ODOMETRY is off) the clock stops until one thrust
+command arrives; that command is applied and the plant advances to the next state sample. So the
+controller sees every sample, answers each with one command, and a run gives the same result every
+time, as fast as the two processes go.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from companion.core.angles import wrap_pi
+from companion.core.vehicle import VehicleParams
+from companion.link import mavlink, thrust
+from companion.link.mavlink import Address, Endpoint, Received, mav
+from companion.link.params import ParamServer, ParamSpec, ParamTable
+from sitl.faults import KINDS, ThrusterFault
+from sitl.plant import Plant
+from sitl.scenario import Scenario
+
+#: ArduSub's flight modes (custom_mode numbers).
+MODES = {"STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "CIRCLE": 7, "SURFACE": 9,
+         "POSHOLD": 16, "MANUAL": 19, "MOTOR_DETECT": 20, "SURFTRAK": 21}
+MANUAL = MODES["MANUAL"]
+SIMULATED_MODES = frozenset({MANUAL})
+AXIS_NAMES = ("X", "Y", "Z", "N")
+#: SIM_THR_<axis>_FAIL codes: 0 none, then the fault kinds.
+FAULT_CODES = {0: None, 1: "failed", 2: "stuck", 3: "weakened"}
+
+#: Default stream rates on the vehicle's clock [Hz] (0 = off), in the order they go out at one instant;
+#: the state messages go last so a sample is complete when its ODOMETRY / LOCAL_POSITION_NED arrives.
+DEFAULT_RATES = {
+    "SYS_STATUS": 1.0,
+    "ESC_INFO": 1.0,
+    "ESC_STATUS": 0.0,
+    "SERVO_OUTPUT_RAW": 4.0,
+    "ATTITUDE": 4.0,
+    "LOCAL_POSITION_NED": 4.0,
+    "ODOMETRY": 0.0,
+}
+MSG_IDS = {
+    "SYS_STATUS": mav.MAVLINK_MSG_ID_SYS_STATUS,
+    "ESC_INFO": 290,
+    "ESC_STATUS": 291,
+    "SERVO_OUTPUT_RAW": mav.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
+    "ATTITUDE": mav.MAVLINK_MSG_ID_ATTITUDE,
+    "LOCAL_POSITION_NED": mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    "ODOMETRY": mav.MAVLINK_MSG_ID_ODOMETRY,
+}
+IDS_TO_NAME = {v: k for k, v in MSG_IDS.items()}
+LOCKSTEP_FRAME_S = 0.1  # advance per command in lockstep when no state stream is on
+
+
+@dataclass
+class SitlOptions:
+    """Attributes:
+    bind: UDP address the vehicle listens on (peers are learned from what they send).
+    out: addresses to send to from the start (a ground station listening, for example).
+    system_id / component_id: the vehicle's MAVLink ids.
+    lockstep: clock advanced by the controller's commands (see the module docstring).
+    speedup: real-time factor (real-time clock only).
+    initial: initial state (8,) or None (zero).
+    log_path: CSV of every plant segment (truth: state, demand, thrust applied, disturbance).
+    max_segment_s: longest plant step in real time [s] (a command waits at most this long).
+    gcs_sysid: the first and last system id taken as ground control (MAV_GCS_SYSID[_HI]).
+    rc_override_time_s: RC_OVERRIDE_TIME: a demand older than this falls back to neutral [s].
+    """
+
+    bind: Address = ("127.0.0.1", 14560)
+    out: tuple[Address, ...] = ()
+    system_id: int = 1
+    component_id: int = 1
+    lockstep: bool = False
+    speedup: float = 1.0
+    initial: np.ndarray | None = None
+    log_path: Path | None = None
+    max_segment_s: float = 0.05
+    gcs_sysid: tuple[int, int] = (255, 255)
+    rc_override_time_s: float = 3.0
+    rates: dict[str, float] = field(default_factory=dict)
+
+
+class SitlVehicle:
+    """The simulated vehicle. :meth:`run` serves until :meth:`stop` (or ``until_s`` of vehicle time)."""
+
+    def __init__(self, params: VehicleParams, scenario: Scenario, options: SitlOptions, can=None) -> None:
+        self.params = params
+        self.scenario = scenario
+        self.opt = options
+        self.full_scale = params.full_scale_array
+        x0 = np.zeros(8) if options.initial is None else np.asarray(options.initial, dtype=float)
+        self.plant = Plant(params, scenario.make_disturbance(), scenario.faults, x0=x0)
+        self.ep = Endpoint(options.bind, options.out, options.system_id, options.component_id)
+        self.can = can
+        self.t_us = 0
+        self.armed = False
+        self.mode = MANUAL
+        self.demand = np.zeros(4)  # normalised, as last commanded
+        self.demand_t_us = -(10**12)
+        self.commands = 0
+        self._answered = True
+        self._trigger_due = False
+        self._stop = threading.Event()
+        self._next_hb = 0.0
+        self._esc_counter = 0
+        self._last_flags: list[int] | None = None
+        self.rx_ignored = 0
+        self.outage_until_us = -1
+        self.param_faults: dict[int, ThrusterFault | None] = {}
+        self._applied = np.zeros(4)
+        rates = dict(DEFAULT_RATES)
+        rates.update(options.rates)
+        self.interval_us = {name: (int(round(1e6 / hz)) if hz > 0 else 0) for name, hz in rates.items()}
+        self.next_us = {name: 0 for name in rates}
+        self.params_table = ParamTable(self._param_specs())
+        self.param_server = ParamServer(self.params_table, self.ep, self.statustext)
+        self._log_fh = None
+        self._log = None
+        if options.log_path is not None:
+            Path(options.log_path).parent.mkdir(parents=True, exist_ok=True)
+            self._log_fh = open(options.log_path, "w", newline="")  # noqa: SIM115 - closed in close()
+            self._log = csv.writer(self._log_fh)
+            self._log.writerow(["t0", "t1", "x", "y", "z", "psi", "u", "v", "w", "r",
+                                "n_x", "n_y", "n_z", "n_n", "tau_x", "tau_y", "tau_z", "tau_n",
+                                "d_x", "d_y", "d_z", "d_n"])
+
+    # ----- parameters ---------------------------------------------------------------------------
+    def _param_specs(self) -> list[ParamSpec]:
+        o = self.opt
+        specs = [
+            ParamSpec("SYSID_THISMAV", o.system_id, 1, 255, True, "this vehicle's system id (read only)",
+                      on_set=self._readonly("SYSID_THISMAV")),
+            ParamSpec("MAV_GCS_SYSID", o.gcs_sysid[0], 1, 255, True, "first ground-control system id"),
+            ParamSpec("MAV_GCS_SYSID_HI", o.gcs_sysid[1], 1, 255, True, "last ground-control system id"),
+            ParamSpec("RC_OVERRIDE_TIME", o.rc_override_time_s, 0.1, 120.0, False,
+                      "override timeout [s]: an older demand falls back to neutral"),
+            ParamSpec("SIM_SPEEDUP", o.speedup, 0.01, 1000.0, False, "real-time factor", on_set=self._set_speedup),
+            ParamSpec("SIM_DIST_SCALE", self.scenario.disturbance_scale, 0.0, 10.0, False,
+                      "disturbance scale (0 = off)", on_set=self._set_dist_scale),
+            ParamSpec("SIM_LINK_OUT_S", 0.0, 0.0, 3600.0, False,
+                      "link outage from now [s of vehicle time]: nothing in or out", on_set=self._set_outage),
+        ]
+        for axis, name in enumerate(AXIS_NAMES):
+            code = 0
+            for f in self.scenario.faults:
+                if f.axis == axis and f.start_s <= 0.0:
+                    code = KINDS.index(f.kind) + 1
+            specs.append(ParamSpec(f"SIM_THR_{name}_FAIL", code, 0, 3, True,
+                                   f"{name} thruster fault from now: 0 none, 1 failed, 2 stuck, 3 weakened",
+                                   on_set=lambda v, a=axis: self._set_fault(a, int(v), None)))
+            specs.append(ParamSpec(f"SIM_THR_{name}_VAL", 0.0, -1e3, 1e3, False,
+                                   f"{name} stuck thrust [N or N m] / weakening gain [0, 1]",
+                                   on_set=lambda v, a=axis: self._set_fault(a, None, v)))
+        return specs
+
+    @staticmethod
+    def _readonly(name: str):
+        def refuse(_v: float) -> None:
+            raise ValueError("read only")
+
+        return refuse
+
+    def _set_outage(self, value: float) -> None:
+        self.outage_until_us = self.t_us + int(value * 1e6)
+
+    def in_outage(self) -> bool:
+        return self.t_us < self.outage_until_us
+
+    def _set_speedup(self, value: float) -> None:
+        self._rebase = True
+        self.opt.speedup = value
+
+    def _set_dist_scale(self, value: float) -> None:
+        d = self.plant.disturbance
+        if hasattr(d, "scale"):
+            d.scale = value
+        elif value > 0:
+            raise ValueError("this scenario has no disturbance to scale")
+
+    def _set_fault(self, axis: int, code: int | None, value: float | None) -> None:
+        name = AXIS_NAMES[axis]
+        if code is None:
+            code = int(self.params_table[f"SIM_THR_{name}_FAIL"])
+        if value is None:
+            value = self.params_table[f"SIM_THR_{name}_VAL"]
+        kind = FAULT_CODES[code]
+        if kind == "weakened" and not 0.0 <= value <= 1.0:
+            raise ValueError(f"a weakening gain must be in [0, 1]; set SIM_THR_{name}_VAL first")
+        t = self.t_us * 1e-6
+        self.param_faults[axis] = None if kind is None else ThrusterFault(axis, kind, t, value)
+        faults = [f for f in self.scenario.faults if f.axis not in self.param_faults]
+        faults += [f for f in self.param_faults.values() if f is not None]
+        self.plant.faults = tuple(faults)
+        self.statustext(f"SIM: {name} thruster {kind or 'restored'} at t={t:.2f}s", mav.MAV_SEVERITY_NOTICE)
+
+    # ----- helpers ------------------------------------------------------------------------------
+    @property
+    def t(self) -> float:
+        return self.t_us * 1e-6
+
+    def statustext(self, text: str, severity: int = mav.MAV_SEVERITY_INFO) -> None:
+        self._send(mavlink.statustext(self.ep, text, severity))
+
+    def _send(self, msg: mavlink.Message, to: Address | None = None) -> None:
+        if not self.in_outage():
+            self.ep.send(msg, to)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def active_faults(self) -> dict[int, ThrusterFault]:
+        out: dict[int, ThrusterFault] = {}
+        for f in self.plant.faults:
+            if f.active(self.t):
+                out[f.axis] = f
+        return out
+
+    def failure_flags(self) -> list[int]:
+        flags = [0, 0, 0, 0]
+        for axis, f in self.active_faults().items():
+            if f.kind == "failed":
+                flags[axis] = mavlink.ESC_FAILURE_GENERIC
+            elif f.kind == "stuck":
+                flags[axis] = mavlink.ESC_FAILURE_MOTOR_STUCK
+        return flags
+
+    # ----- the plant -------------------------------------------------------------------------------
+    def _demand_now(self) -> np.ndarray:
+        timeout_us = int(self.params_table["RC_OVERRIDE_TIME"] * 1e6)
+        if not self.armed or self.mode not in SIMULATED_MODES or self.t_us - self.demand_t_us > timeout_us:
+            return np.zeros(4)
+        return self.demand
+
+    def _advance(self, dt_us: int) -> None:
+        if dt_us <= 0:
+            return
+        n = self._demand_now()
+        tau = thrust.denormalise(n, self.full_scale)
+        x_before = self.plant.x.copy()
+        step = self.plant.step(tau, dt_us * 1e-6)
+        t0 = self.t_us
+        self.t_us += dt_us
+        self.plant.t = self.t_us * 1e-6
+        self._applied = step.tau_applied
+        if self._log is not None:
+            self._log.writerow([f"{t0 * 1e-6:.6f}", f"{self.t_us * 1e-6:.6f}"]
+                               + [f"{v:.9g}" for v in (*x_before, *n, *step.tau_applied, *step.disturbance)])
+
+    # ----- output streams ---------------------------------------------------------------------------
+    def _next_due_us(self) -> int:
+        due = [self.next_us[k] for k, iv in self.interval_us.items() if iv > 0]
+        return min(due) if due else self.t_us + int(LOCKSTEP_FRAME_S * 1e6)
+
+    def _trigger(self) -> str | None:
+        if self.interval_us.get("ODOMETRY", 0) > 0:
+            return "ODOMETRY"
+        if self.interval_us.get("LOCAL_POSITION_NED", 0) > 0:
+            return "LOCAL_POSITION_NED"
+        return None
+
+    def _emit_due(self) -> bool:
+        """Send the streams due now; True when the lockstep trigger went out."""
+        trig = self._trigger()
+        sent_trigger = False
+        for name, iv in self.interval_us.items():
+            if iv <= 0 or self.next_us[name] > self.t_us:
+                continue
+            self._send_stream(name)
+            # Next sample on the stream's grid (the clock may have jumped past several).
+            self.next_us[name] = (self.t_us // iv + 1) * iv
+            sent_trigger |= name == trig
+        flags = self.failure_flags()
+        if flags != self._last_flags:
+            if self._last_flags is not None:
+                self._send_stream("ESC_INFO")  # a change is reported at once
+            self._last_flags = flags
+        return sent_trigger
+
+    def _send_stream(self, name: str) -> None:
+        x = self.plant.x
+        t_ms = (self.t_us // 1000) & 0xFFFFFFFF
+        enc = self.ep.encoder
+        psi = float(wrap_pi(x[3]))
+        if name == "ATTITUDE":
+            msg = enc.attitude_encode(t_ms, 0.0, 0.0, psi, 0.0, 0.0, float(x[7]))
+        elif name == "LOCAL_POSITION_NED":
+            c, s = math.cos(x[3]), math.sin(x[3])
+            msg = enc.local_position_ned_encode(t_ms, float(x[0]), float(x[1]), float(x[2]),
+                                                float(c * x[4] - s * x[5]), float(s * x[4] + c * x[5]), float(x[6]))
+        elif name == "ODOMETRY":
+            q = [math.cos(psi / 2), 0.0, 0.0, math.sin(psi / 2)]
+            nan21 = [math.nan] + [0.0] * 20
+            msg = enc.odometry_encode(self.t_us, mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_FRD,
+                                      float(x[0]), float(x[1]), float(x[2]), q, float(x[4]), float(x[5]), float(x[6]),
+                                      0.0, 0.0, float(x[7]), nan21, nan21, 0, mav.MAV_ESTIMATOR_TYPE_MOCAP, 100)
+        elif name == "SYS_STATUS":
+            sensors = mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+            health = sensors if not any(self.failure_flags()) else mav.MAV_SYS_STATUS_SENSOR_3D_GYRO
+            msg = enc.sys_status_encode(sensors, sensors, health, 0, 16000, -1, -1, 0, 0, 0, 0, 0, 0)
+        elif name == "SERVO_OUTPUT_RAW":
+            n = thrust.normalise(self._applied, self.full_scale)
+            pwm = [int(round(thrust.PWM_NEUTRAL + thrust.PWM_SPAN * v)) for v in n]
+            msg = enc.servo_output_raw_encode(self.t_us & 0xFFFFFFFF, 0, *pwm, 0, 0, 0, 0)
+        elif name == "ESC_INFO":
+            flags = self.failure_flags()
+            online = sum(1 << i for i in range(4) if flags[i] != mavlink.ESC_FAILURE_GENERIC)
+            self._esc_counter += 1
+            msg = mavlink.esc_info(self.t_us, flags, online, self._esc_counter)
+        elif name == "ESC_STATUS":
+            n = thrust.normalise(self._applied, self.full_scale)
+            msg = mavlink.esc_status(self.t_us, [int(3000 * v) for v in n])
+        else:
+            return
+        self._send(msg)
+
+    def _heartbeat(self) -> None:
+        now = time.monotonic()
+        if now < self._next_hb:
+            return
+        self._next_hb = now + 1.0
+        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+        state = mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY
+        self._send(self.ep.encoder.heartbeat_encode(mav.MAV_TYPE_SUBMARINE, mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                      base, self.mode, state))
+
+    # ----- input ------------------------------------------------------------------------------------
+    def _service(self, timeout: float) -> None:
+        """Handle what has arrived (waiting at most ``timeout`` [s] for it)."""
+        can_wait = 0.0
+        if self.can is not None:  # wait on the CAN bus instead, with the socket polled as well
+            can_wait, timeout = min(timeout, 0.002), 0.0
+        for rx in self.ep.poll(timeout):
+            if self.in_outage():
+                continue  # lost on the way in
+            try:
+                self._handle(rx)
+            except Exception as exc:  # noqa: BLE001 - bad input never stops the vehicle
+                self.rx_ignored += 1
+                self.statustext(f"SITL: bad {rx.msg.get_type()}: {exc}"[:50], mav.MAV_SEVERITY_WARNING)
+        if self.can is not None:
+            for demand, _node in self.can.poll(can_wait):
+                if self.in_outage():
+                    continue
+                self._take_demand(demand)
+
+    def _is_gcs(self, sysid: int) -> bool:
+        return int(self.params_table["MAV_GCS_SYSID"]) <= sysid <= int(self.params_table["MAV_GCS_SYSID_HI"])
+
+    def _take_demand(self, demand: np.ndarray) -> None:
+        """A thrust command (any transport): applied when armed; in lockstep it also advances the clock."""
+        self.commands += 1
+        self._answered = True
+        if self.armed:
+            new = np.where(np.isfinite(demand), demand, self.demand)
+            self.demand = np.clip(new, -1.0, 1.0)
+            self.demand_t_us = self.t_us
+
+    def _handle(self, rx: Received) -> None:
+        msg = rx.msg
+        kind = msg.get_type()
+        target = getattr(msg, "target_system", 0)
+        if target not in (0, self.opt.system_id):
+            self._forward(rx)
+            return
+        if target == 0 and kind not in ("RC_CHANNELS_OVERRIDE", "MANUAL_CONTROL"):
+            self._forward(rx)
+        if self.param_server.handle(rx):
+            return
+        if kind == "RC_CHANNELS_OVERRIDE":
+            if target != self.opt.system_id or not self._is_gcs(msg.get_srcSystem()):
+                self.rx_ignored += 1
+                return
+            chans = [getattr(msg, f"chan{i}_raw") for i in range(1, 19)]
+            self._take_demand(thrust.from_rc_channels(chans, self.demand))
+        elif kind == "MANUAL_CONTROL":
+            if target != self.opt.system_id or not self._is_gcs(msg.get_srcSystem()):
+                self.rx_ignored += 1
+                return
+            self._take_demand(thrust.from_manual_control(msg.x, msg.y, msg.z, msg.r))
+        elif kind in ("COMMAND_LONG", "COMMAND_INT"):
+            self._command(rx)
+        elif kind == "SET_MODE":
+            result = self._set_mode(int(msg.custom_mode), int(msg.base_mode))
+            self._send(self.ep.encoder.command_ack_encode(mav.MAVLINK_MSG_ID_SET_MODE, result), rx.addr)
+
+    def _forward(self, rx: Received) -> None:
+        others = [a for a in self.ep.peers if a != rx.addr]
+        if others:
+            self.ep.send_raw(rx.raw, others)
+
+    def _set_mode(self, custom_mode: int, base_mode: int) -> int:
+        if not base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return mav.MAV_RESULT_DENIED
+        if custom_mode not in MODES.values():
+            return mav.MAV_RESULT_DENIED
+        if custom_mode not in SIMULATED_MODES:
+            name = next(k for k, v in MODES.items() if v == custom_mode)
+            self.statustext(f"SITL: mode {name} not simulated (MANUAL only)", mav.MAV_SEVERITY_WARNING)
+            return mav.MAV_RESULT_UNSUPPORTED
+        self.mode = custom_mode
+        return mav.MAV_RESULT_ACCEPTED
+
+    def _command(self, rx: Received) -> None:
+        msg = rx.msg
+        if msg.target_component not in (0, self.opt.component_id):
+            return
+        cmd = int(msg.command)
+        p = [msg.param1, msg.param2, msg.param3, msg.param4]
+        result = mav.MAV_RESULT_UNSUPPORTED
+        if not all(math.isfinite(v) for v in p):
+            result = mav.MAV_RESULT_DENIED
+        elif cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] == 1.0:
+                self.armed = True
+                result = mav.MAV_RESULT_ACCEPTED
+                self.statustext("Arming motors", mav.MAV_SEVERITY_INFO)
+            elif p[0] == 0.0:
+                self.armed = False
+                self.demand = np.zeros(4)
+                result = mav.MAV_RESULT_ACCEPTED
+                self.statustext("Disarming motors", mav.MAV_SEVERITY_INFO)
+            else:
+                result = mav.MAV_RESULT_DENIED
+        elif cmd == mav.MAV_CMD_DO_SET_MODE:
+            result = self._set_mode(int(p[1]), int(p[0]))
+        elif cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+            name = IDS_TO_NAME.get(int(p[0]))
+            if name is None:
+                result = mav.MAV_RESULT_DENIED
+            else:
+                iv = p[1]
+                if iv < 0:
+                    self.interval_us[name] = 0
+                elif iv == 0:
+                    hz = DEFAULT_RATES[name]
+                    self.interval_us[name] = int(round(1e6 / hz)) if hz > 0 else 0
+                else:
+                    self.interval_us[name] = max(int(iv), 1000)  # at most 1 kHz
+                if self.interval_us[name] > 0:
+                    self._send_stream(name)  # the first sample at once
+                    iv_us = self.interval_us[name]
+                    self.next_us[name] = (self.t_us // iv_us + 1) * iv_us
+                result = mav.MAV_RESULT_ACCEPTED
+        elif cmd == mav.MAV_CMD_REQUEST_MESSAGE:
+            name = IDS_TO_NAME.get(int(p[0]))
+            if name is not None:
+                self._send_stream(name)
+                result = mav.MAV_RESULT_ACCEPTED
+            elif int(p[0]) == mav.MAVLINK_MSG_ID_HEARTBEAT:
+                self._next_hb = 0.0
+                self._heartbeat()
+                result = mav.MAV_RESULT_ACCEPTED
+            else:
+                result = mav.MAV_RESULT_DENIED
+        self._send(self.ep.encoder.command_ack_encode(cmd, result), rx.addr)
+
+    # ----- the loop ----------------------------------------------------------------------------------
+    def run(self, until_s: float | None = None) -> None:
+        """Serve until :meth:`stop` or until the vehicle's clock reaches ``until_s``."""
+        self._rebase = True
+        self._emit_due()
+        self._answered = not self.opt.lockstep
+        wall0, t0_us = 0.0, 0
+        try:
+            while not self._stop.is_set():
+                self._heartbeat()
+                if until_s is not None and self.t >= until_s:
+                    break
+                if self.opt.lockstep:
+                    if not self._answered:
+                        self._service(0.2)
+                        continue
+                    target_us = self._next_due_us()
+                    self._answered = True
+                    self._advance(target_us - self.t_us)
+                    if self._emit_due() and not self.in_outage():
+                        self._answered = False
+                    self._service(0.0)
+                else:
+                    if self._rebase:
+                        wall0, t0_us, self._rebase = time.monotonic(), self.t_us, False
+                    target_us = t0_us + int((time.monotonic() - wall0) * self.opt.speedup * 1e6)
+                    seg_us = int(self.opt.max_segment_s * 1e6)
+                    while self.t_us < target_us:
+                        step_to = min(target_us, self._next_due_us(), self.t_us + seg_us)
+                        self._advance(max(step_to - self.t_us, 1))
+                        self._emit_due()
+                    wait_us = max(0, min(self._next_due_us(), self.t_us + seg_us) - self.t_us)
+                    self._service(min(0.05, wait_us * 1e-6 / self.opt.speedup))
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        if self._log_fh is not None:
+            self._log_fh.close()
+            self._log_fh = None
+            self._log = None
+        self.ep.close()
+        if self.can is not None:
+            self.can.close()

@@ -1,0 +1,189 @@
+"""The companion and the SITL as two processes on real loopback sockets (and, for CAN, two threads on
+python-can's virtual bus): the mission over UDP in lockstep, arming and modes, a sway-thruster failure
+injected mid-mission, failsafe on a silenced link and recovery, clean shutdown."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.link.mavlink import mav
+from companion.process import read_log, start_sitl, stop_process
+from companion.sim import simulate
+from tests.sitl_helpers import Client, sitl_thread
+
+SHORT = """
+name = "short"
+[start]
+position = [2.0, 1.0, 2.0]
+yaw = 0.0
+hold_s = {hold}
+[[phases]]
+name = "descent"
+kind = "trajectory"
+duration_s = {duration}
+x = "2 + 0.2*t"
+y = "1 + 0.05*t"
+z = "22 - 20*exp(-((x - 2)**2 + (y - 1)**2)/25)"
+"""
+
+
+def mission_file(tmp_path: Path, hold: float = 2.0, duration: float = 30.0) -> Path:
+    path = tmp_path / "short.toml"
+    path.write_text(SHORT.format(hold=hold, duration=duration))
+    return path
+
+
+def companion_cmd(port: int, mission: Path, tmp_path: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-u", "-m", "companion.cli", "run", "--vehicle", f"127.0.0.1:{port}", "--model", "nn1",
+            "--mission", str(mission), "--start", "--log", str(tmp_path / "ticks.csv"),
+            "--summary", str(tmp_path / "summary.json"), "--quiet", *extra]
+
+
+def test_mission_over_udp_in_lockstep_matches_in_process(tmp_path):
+    mission = mission_file(tmp_path)
+    sitl, (_, port) = start_sitl(["--scenario", "disturbed", "--mission", str(mission), "--lockstep"])
+    watcher = Client(("127.0.0.1", port))
+    try:
+        comp = subprocess.run(companion_cmd(port, mission, tmp_path, "--lockstep"), capture_output=True, text=True,
+                              timeout=120)
+        assert comp.returncode == 0, comp.stderr[-2000:]
+        # The vehicle was armed in MANUAL by the companion, and the companion announced itself.
+        hb = watcher.wait("HEARTBEAT", 2.0, lambda m: m.get_srcComponent() == 191, past=True)
+        assert hb is not None and hb.type == mav.MAV_TYPE_ONBOARD_CONTROLLER
+        assert watcher.wait("STATUSTEXT", 1.0, lambda m: "Arming" in m.text, past=True) is not None
+    finally:
+        watcher.close()
+        stop_process(sitl)
+    out, _ = sitl.communicate(timeout=10)
+    assert sitl.returncode == 0 and '"event": "stopped"' in out  # clean shutdown
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["completed"] and summary["counters"]["failsafe_events"] == 0
+    log = read_log(tmp_path / "ticks.csv")
+    udp_pos = np.column_stack([log.column(c) for c in ("x", "y", "z")])
+    # The same mission in-process, with the same command quantisation (RC override, 1 us) ...
+    ref, ref_log = simulate("nn1", "disturbed", str(mission), encoding="rc_override")
+    pos = np.column_stack([ref_log.column(c) for c in ("x", "y", "z")])
+    assert len(pos) == len(udp_pos)
+    assert np.max(np.abs(pos - udp_pos)) < 1e-4  # float32 state on the wire is all that differs
+    for a, b in zip(ref["phases"], summary["phases"]):
+        assert np.max(np.abs(np.array(a["max_abs_err_m"]) - b["max_abs_err_m"])) < 1e-4
+    # Without the quantisation (1 us of PWM = 0.5 N of surge) the errors move by a few millimetres.
+    plain, _ = simulate("nn1", "disturbed", str(mission))
+    for a, b in zip(plain["phases"], summary["phases"]):
+        assert np.max(np.abs(np.array(a["max_abs_err_m"]) - b["max_abs_err_m"])) < 5e-3
+
+
+def test_sway_failure_injected_mid_mission(tmp_path):
+    mission = mission_file(tmp_path, duration=40.0)
+    sitl, (_, port) = start_sitl(["--scenario", "disturbed", "--mission", str(mission), "--lockstep"])
+    gcs = Client(("127.0.0.1", port))
+    comp = subprocess.Popen(companion_cmd(port, mission, tmp_path, "--lockstep"), stderr=subprocess.PIPE, text=True)
+    try:
+        odo = gcs.wait("ODOMETRY", 60.0, lambda m: m.time_usec >= 10_000_000)
+        assert odo is not None, "the mission did not get going"
+        pv = gcs.param_set("SIM_THR_Y_FAIL", 1)
+        assert pv is not None and pv.param_value == 1.0
+        esc = gcs.wait("ESC_INFO", 10.0, lambda m: m.failure_flags[1] != 0, past=True)
+        assert esc is not None
+        note = gcs.wait("STATUSTEXT", 20.0, lambda m: "underactuated" in m.text, past=True)
+        assert note is not None and note.get_srcComponent() == 191  # the companion said so
+        _, err = comp.communicate(timeout=120)
+        assert comp.returncode == 0, err[-2000:]
+    finally:
+        gcs.close()
+        stop_process(comp)
+        stop_process(sitl)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["completed"] and summary["counters"]["mode_switches"] == 1
+    log = read_log(tmp_path / "ticks.csv")
+    t, tau_y = log.column("t"), log.column("tau_y")
+    assert np.all(tau_y[t > 14.0] == 0.0)  # underactuated: no sway command after the switch
+    assert np.any(tau_y[t < 10.0] != 0.0)
+    assert summary["phases"][0]["max_3d_err_m"] < 0.3
+
+
+def test_failsafe_on_silenced_link_and_recovery(tmp_path):
+    mission = mission_file(tmp_path, hold=3.0, duration=6.0)
+    sitl, (_, port) = start_sitl(["--scenario", "nominal", "--mission", str(mission), "--speedup", "1"])
+    gcs = Client(("127.0.0.1", port))
+    comp = subprocess.Popen(companion_cmd(port, mission, tmp_path), stderr=subprocess.PIPE, text=True)
+    try:
+        hb = gcs.wait("HEARTBEAT", 20.0, lambda m: m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+        assert hb is not None, "never armed"
+        time.sleep(1.0)
+        assert gcs.param_set("SIM_LINK_OUT_S", 2.5) is not None  # 2.5 s with nothing in or out
+        _, err = comp.communicate(timeout=60)
+        assert comp.returncode == 0, err[-2000:]
+    finally:
+        gcs.close()
+        stop_process(comp)
+        stop_process(sitl)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    events = summary["events"]
+    assert any(e.startswith("failsafe: no state") for e in events), events
+    assert any(e.startswith("failsafe cleared") for e in events), events
+    assert summary["counters"]["failsafe_events"] == 1 and summary["completed"]
+    assert "failsafe: no state" in err
+
+
+def test_companion_stops_cleanly_and_disarms(tmp_path):
+    mission = mission_file(tmp_path, hold=30.0)
+    sitl, (_, port) = start_sitl(["--mission", str(mission), "--speedup", "1"])
+    gcs = Client(("127.0.0.1", port))
+    comp = subprocess.Popen(companion_cmd(port, mission, tmp_path), stderr=subprocess.PIPE, text=True)
+    try:
+        assert gcs.wait("HEARTBEAT", 20.0, lambda m: m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED) is not None
+        time.sleep(1.0)
+        comp.send_signal(signal.SIGTERM)
+        _, err = comp.communicate(timeout=15)
+        assert "Traceback" not in err
+        hb = gcs.wait("HEARTBEAT", 3.0, lambda m: not m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+        assert hb is not None, "left armed"
+        assert (tmp_path / "summary.json").exists() and (tmp_path / "ticks.csv").stat().st_size > 0
+    finally:
+        gcs.close()
+        stop_process(comp)
+        stop_process(sitl)
+
+
+@pytest.mark.parametrize("transport", ["can_array", "can_raw"])
+def test_can_end_to_end_on_the_virtual_bus(tmp_path, transport):
+    """Thrust over DroneCAN: the SITL's plant takes it from the same python-can virtual bus."""
+    from companion.config import load_controller, load_mission, load_vehicle
+    from companion.core.autopilot import Autopilot
+    from companion.link.can import CanInput, CanSettings
+    from companion.runtime import Companion, CompanionConfig
+    from companion.sim import load_dt_model
+
+    params = load_vehicle()
+    channel = f"auv-test-{transport}"
+    can_in = CanInput(CanSettings("virtual", channel, node_id=10), params.full_scale_array)
+    mission = load_mission(mission_file(tmp_path, duration=20.0))
+    with sitl_thread("nominal", lockstep=True, initial=np.r_[mission.start_position, 0, 0, 0, 0, 0], can=can_in) as v:
+        model = load_dt_model("nn1", params)
+        ctrl = load_controller("nn1")
+        ap = Autopilot(model, params, ctrl.nmpc, mission, ctrl.observer_gain, ctrl.observer_bound)
+        cfg = CompanionConfig(vehicle_address=v.ep.address, transport=transport, lockstep=True,
+                              can=CanSettings("virtual", channel, node_id=100))
+        rows = []
+        comp = Companion(cfg, ap, params.full_scale_array,
+                         log=lambda s, o, tau, ms: rows.append((s.t, s.x, o.reference)))
+        result = {}
+        th = threading.Thread(target=lambda: result.setdefault("ok", comp.run(start=True, max_wall_s=120)))
+        th.start()
+        th.join(timeout=150)
+        assert not th.is_alive()
+    assert result["ok"]
+    assert can_in.received >= comp.counters.ticks and can_in.rejected == 0
+    assert v.commands == can_in.received  # every command came over CAN, none over MAVLink
+    err = [np.abs(x[:3] - ref[:3]).max() for t, x, ref in rows if t > 12.0]
+    assert max(err) < 0.06
