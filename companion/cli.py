@@ -43,6 +43,20 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         res = bench_model.run(models_dir=args.models_dir)
         print(json.dumps(res, indent=1) if args.json else bench_model.format_table(res))
         return 0
+    if args.what == "mpc":
+        from companion.bench import mpc as bench_mpc
+
+        def progress(text: str) -> None:
+            print(f"  {text} ...", file=sys.stderr, flush=True)
+
+        horizons = tuple(int(n) for n in args.horizons.split(",")) if args.horizons else (
+            (10, 40) if args.quick else bench_mpc.HORIZONS)
+        res = bench_mpc.run(models=tuple(args.models.split(",")), horizons=horizons,
+                            backends=args.backends.split(",") if args.backends else None,
+                            phase3_s=args.phase3_s if args.phase3_s else (30.0 if args.quick else 120.0),
+                            progress=progress)
+        print(json.dumps(res, indent=1) if args.json else bench_mpc.format_table(res))
+        return 0
     raise SystemExit(f"unknown benchmark {args.what!r}")
 
 
@@ -137,13 +151,16 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from companion.process import run_demo
 
     summary = run_demo(model=args.model, scenario=args.scenario, mission=args.mission, out_dir=args.out,
-                       transport=args.transport, quiet=args.json)
+                       transport=args.transport, quiet=args.json, speedup=args.speedup)
     if args.json:
         print(json.dumps(summary, indent=1))
     else:
         _print_summary(summary)
-        print(f"  over UDP in lockstep ({args.transport}): {summary['sim_time_s']:.0f} s of mission in "
-              f"{summary['wall_s']:.1f} s wall ({summary['realtime_factor']:.0f}x real time)")
+        clock = "in lockstep" if args.speedup is None else f"in real time x{args.speedup:g}"
+        c = summary.get("counters") or {}
+        print(f"  over UDP {clock} ({args.transport}): {summary['sim_time_s']:.0f} s of mission in "
+              f"{summary['wall_s']:.1f} s wall ({summary['realtime_factor']:.0f}x real time); "
+              f"deadline overruns {c.get('overruns', 0)}, fallbacks {c.get('fallbacks', 0)}")
         print(f"logs and figures in {args.out}/")
     return 0 if summary["completed"] else 1
 
@@ -168,8 +185,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("bench", help="benchmarks that print figures")
-    p.add_argument("what", choices=["model"])
+    p.add_argument("what", choices=["model", "mpc"])
     p.add_argument("--json", action="store_true")
+    p.add_argument("--quick", action="store_true", help="mpc: a small set (N 10 and 40, 30 s of Phase 3)")
+    p.add_argument("--models", default="nn1,nn2", help="mpc: models")
+    p.add_argument("--horizons", help="mpc: comma-separated N (default 10,20,40,80,160)")
+    p.add_argument("--backends", help="mpc: QP backends (default every installed one)")
+    p.add_argument("--phase3-s", type=float, help="mpc: seconds of Phase 3 flown (default 120)")
     p.add_argument("--models-dir", help="folder with the model files (default config/models)")
     p.set_defaults(func=_cmd_bench)
 
@@ -218,6 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="disturbed")
     p.add_argument("--mission", default="paper")
     p.add_argument("--transport", default="rc_override", help="rc_override or manual_control")
+    p.add_argument("--speedup", type=float, help="real time times this factor instead of lockstep")
     p.add_argument("--out", default="runs/demo", help="folder for logs and figures")
     p.add_argument("--json", action="store_true", help="print the same JSON as simulate --json")
     p.set_defaults(func=_cmd_demo)

@@ -137,6 +137,7 @@ def load_controller(model: str, path: str | Path | None = None, **overrides: Any
         trust_shrink=pick("trust_shrink", "number", positive=True, maximum=1.0),
         input_margin=pick("input_margin", "number", nonnegative=True, maximum=0.5),
         velocity_margin=pick("velocity_margin", "vector", 4, nonnegative=True),
+        underactuated_velocity_margin=pick("underactuated_velocity_margin", "vector", 4, nonnegative=True),
         qp_backend=pick("qp_backend", "string"),
     )
     fields.update({k: v for k, v in overrides.items() if v is not None})

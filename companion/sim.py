@@ -61,17 +61,21 @@ def simulate(
     progress=None,
     phases: int | None = None,
     encoding: str = "none",
+    controller: dict[str, Any] | None = None,
+    on_tick=None,
 ) -> tuple[dict[str, Any], SimLog]:
     """Run the mission; returns the summary (the ``--json`` object) and the per-tick log.
 
     ``encoding``: pass each command through a transport's encoding first (``rc_override``,
     ``manual_control``, ``can_array``, ``can_raw``), to see what its quantisation does.
+    ``controller``: overrides of controller.toml's settings (``velocity_margin=...``, ...).
+    ``on_tick``: called with each tick's ``TickOutput`` (benchmarks read the timings there).
     """
     from companion.link.thrust import round_trip
 
     params = load_vehicle()
     model = load_dt_model(model_name, params)
-    ctrl = load_controller(Path(model_name).stem, horizon=horizon, qp_backend=qp_backend)
+    ctrl = load_controller(Path(model_name).stem, horizon=horizon, qp_backend=qp_backend, **(controller or {}))
     scen = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     mis = mission if isinstance(mission, Mission) else load_mission(mission)
     if phases is not None:
@@ -95,6 +99,8 @@ def simulate(
             ap.set_failed_axes(failed)
             failed_now = failed
         out = ap.tick(t, x)
+        if on_tick is not None:
+            on_tick(out)
         if out.finished:
             completed = not ap.runner.failed
             break

@@ -384,7 +384,9 @@ class SitlVehicle:
     def _handle(self, rx: Received) -> None:
         msg = rx.msg
         kind = msg.get_type()
-        target = getattr(msg, "target_system", 0)
+        target = getattr(msg, "target_system", None)
+        if target is None:  # MANUAL_CONTROL names its field "target"
+            target = getattr(msg, "target", 0) if kind == "MANUAL_CONTROL" else 0
         if target not in (0, self.opt.system_id):
             self._forward(rx)
             return

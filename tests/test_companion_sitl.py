@@ -187,3 +187,83 @@ def test_can_end_to_end_on_the_virtual_bus(tmp_path, transport):
     assert v.commands == can_in.received  # every command came over CAN, none over MAVLink
     err = [np.abs(x[:3] - ref[:3]).max() for t, x, ref in rows if t > 12.0]
     assert max(err) < 0.06
+
+
+def test_demo_merges_the_sitl_truth_and_writes_figures(tmp_path):
+    from companion.process import run_demo
+
+    mission = mission_file(tmp_path, duration=24.0)
+    summary = run_demo("nn1", "disturbed", str(mission), out_dir=str(tmp_path / "demo"), quiet=True)
+    assert summary["completed"] and summary["transport"] == "udp" and summary["wall_s"] > 0
+    assert set(summary) >= {"phases", "violations", "tick_ms", "sqp_iterations", "qp_solver", "model", "scenario"}
+    log = read_log(tmp_path / "demo" / "nn1-disturbed-udp.csv")
+    _, ref_log = simulate("nn1", "disturbed", str(mission), encoding="rc_override")
+    # The disturbance the SITL applied over each tick, merged from its log, is the in-process one.
+    for c in ("d_x", "d_y", "d_n", "tau_x"):
+        assert np.allclose(log.column(c), ref_log.column(c), atol=1e-3), c
+    assert list((tmp_path / "demo").glob("fig2-*.png"))
+
+
+@pytest.mark.parametrize("extra", [["--state-source", "local_position"], ["--transport", "manual_control"]])
+def test_other_state_source_and_output(tmp_path, extra):
+    """LOCAL_POSITION_NED + ATTITUDE in (what ArduSub streams), or MANUAL_CONTROL out."""
+    mission = mission_file(tmp_path, duration=24.0)
+    sitl, (_, port) = start_sitl(["--scenario", "disturbed", "--mission", str(mission), "--lockstep"])
+    try:
+        comp = subprocess.run(companion_cmd(port, mission, tmp_path, "--lockstep", *extra), capture_output=True,
+                              text=True, timeout=120)
+        assert comp.returncode == 0, comp.stderr[-2000:]
+    finally:
+        stop_process(sitl)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    encoding = "manual_control" if "manual_control" in extra else "rc_override"
+    ref, _ = simulate("nn1", "disturbed", str(mission), encoding=encoding)
+    assert summary["completed"] and summary["output"] == encoding
+    for a, b in zip(ref["phases"], summary["phases"]):
+        assert np.max(np.abs(np.array(a["max_abs_err_m"]) - b["max_abs_err_m"])) < 1e-3
+
+
+def test_slow_solve_falls_back_on_time_and_heartbeat_goes_on(tmp_path):
+    """A tick that overruns its deadline sends the shifted previous plan; the heartbeat never stops."""
+    from companion.config import load_controller, load_mission, load_vehicle
+    from companion.core.autopilot import Autopilot
+    from companion.runtime import Companion, CompanionConfig
+    from companion.sim import load_dt_model
+
+    params = load_vehicle()
+    mission = load_mission(mission_file(tmp_path, hold=2.0, duration=6.0))
+    with sitl_thread("nominal", speedup=1.0, initial=np.r_[mission.start_position, 0, 0, 0, 0, 0]) as v:
+        ctrl = load_controller("nn1")
+        ap = Autopilot(load_dt_model("nn1", params), params, ctrl.nmpc, mission, ctrl.observer_gain,
+                       ctrl.observer_bound)
+        real_tick, calls = ap.tick, []
+
+        def slow_tick(t, x, budget_s=None):
+            calls.append(t)
+            if len(calls) == 4:
+                time.sleep(2.5)  # a solve that takes 2.5 T
+            return real_tick(t, x, budget_s)
+
+        ap.tick = slow_tick
+        sent = []
+        comp = Companion(CompanionConfig(vehicle_address=v.ep.address), ap, params.full_scale_array)
+        real_send = comp.output.send
+        comp.output.send = lambda tau: (sent.append((time.monotonic(), np.array(tau))), real_send(tau))
+        watcher = Client(v.ep.address)
+        try:
+            th = threading.Thread(target=lambda: comp.run(start=True, max_wall_s=30), daemon=True)
+            th.start()
+            hb = []
+            end = time.monotonic() + 30
+            while th.is_alive() and time.monotonic() < end:
+                m = watcher.wait("HEARTBEAT", 0.5, lambda m: m.get_srcComponent() == 191)
+                if m is not None:
+                    hb.append(time.monotonic())
+            th.join(timeout=5)
+        finally:
+            watcher.close()
+    assert comp.completed and comp.counters.overruns >= 1 and comp.counters.fallbacks >= 2
+    gaps = np.diff([s[0] for s in sent])
+    assert gaps.max() < 1.0  # commands kept going out through the 2.5 s solve
+    assert all(np.all(np.abs(tau) <= params.thrust_limit_array) for _, tau in sent)
+    assert np.diff(hb).max() < 1.6  # and the heartbeat kept its 1 Hz

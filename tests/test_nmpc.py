@@ -47,8 +47,8 @@ def test_unknown_backend_lists_installed():
         NMPCSettings(qp_backend="nosuch")
 
 
-def tick_setup(nn2, params, N=10):
-    settings = load_controller("nn2").nmpc
+def tick_setup(nn2, params, settings=None, N=10):
+    settings = settings or load_controller("nn2").nmpc
     mpc = NNSQP(nn2, params, settings)
     x0 = np.array([0, 0, 5, 0.3, 0.2, 0.0, 0.0, 0.0])
     ref = np.tile(x0, (N, 1))
@@ -113,3 +113,31 @@ def test_mission_file_holds_the_papers_phases():
     assert [p.name for p in m.phases] == ["descent", "transit", "inspection"]
     assert m.phases[0].duration_s == 100 and m.phases[2].duration_s == 800
     assert m.phases[1].target == (60.0, 10.0, 30.0)
+
+
+def test_restoration_brakes_even_when_tracking_wants_more_speed(nn2, params):
+    """Over the sway limit with a reference that runs away sideways: the first QP of the tick restores
+    (it minimises the excess alone), so the plan brakes instead of riding the limit."""
+    mpc, x0, ref = tick_setup(nn2, params)
+    x0 = x0.copy()
+    x0[5] = 0.13
+    ref = ref.copy()
+    ref[:, 1] = x0[1] + 0.4 * 0.25 * np.arange(1, 11)  # 0.4 m/s to the right, beyond the limit
+    res = mpc.solve(x0, ref, np.array([0.0, 10.0, 0.0, 0.0]))  # and a 10 N push the same way
+    assert res.violation < 0.005  # (riding the limit left 0.027 m/s of excess here)
+    assert res.predicted[1, 5] < x0[5] - 0.03
+    assert res.tau[1] < 0.0  # sway thrust against the push
+
+
+def test_underactuated_margin_applies_only_with_a_failed_thruster(nn2, params):
+    settings = NMPCSettings(velocity_margin=(0.02, 0.04, 0.02, 0.02),
+                            underactuated_velocity_margin=(0.02, 0.01, 0.02, 0.02))
+    mpc, x0, ref = tick_setup(nn2, params, settings)
+    mpc.solve(x0, ref, np.zeros(4))
+    assert mpc.v_max[1] == pytest.approx(params.speed_limits[1] - 0.04)
+    mpc.set_failed_axes({1})
+    mpc.solve(x0, ref, np.zeros(4))
+    assert mpc.v_max[1] == pytest.approx(params.speed_limits[1] - 0.01)
+    mpc.set_failed_axes(set())
+    mpc.solve(x0, ref, np.zeros(4))
+    assert mpc.v_max[1] == pytest.approx(params.speed_limits[1] - 0.04)

@@ -26,6 +26,8 @@ from companion.core.qp import QPError, QPProblem, check_backend, solve
 from companion.core.vehicle import VehicleParams
 
 FEAS_TOL = 1e-9
+#: Regularisation of the restoration QP (its objective is the velocity excess in (m/s)^2).
+RESTORE_REG = 1e-8
 
 
 @dataclass(frozen=True)
@@ -42,6 +44,9 @@ class NMPCSettings:
         trust_grow, trust_shrink: factors on success / rejection.
         input_margin: the input box is tau_max * (1 - input_margin).
         velocity_margin: back-off [m/s, m/s, m/s, rad/s] from the speed limits on the prediction.
+        underactuated_velocity_margin: the back-off while a thruster is failed (None: the same). A
+            large sway back-off keeps the plant inside (4b) when the sway thruster can counter a
+            disturbance jump; without that thruster it cannot be enforced and only hampers tracking.
         qp_backend: qpsolvers backend name.
     """
 
@@ -58,6 +63,7 @@ class NMPCSettings:
     trust_shrink: float = 0.25
     input_margin: float = 0.02
     velocity_margin: tuple[float, float, float, float] = (0.02, 0.006, 0.02, 0.02)
+    underactuated_velocity_margin: tuple[float, float, float, float] | None = None
     qp_backend: str = "daqp"
 
     def __post_init__(self) -> None:
@@ -120,9 +126,12 @@ class NNSQP:
         self.params = params
         self.settings = settings
         self.tau_max = params.thrust_limit_array * (1.0 - settings.input_margin)
-        self.v_max = params.speed_limit_array - np.asarray(settings.velocity_margin)
-        if np.any(self.v_max <= 0):
+        self._v_max_full = params.speed_limit_array - np.asarray(settings.velocity_margin)
+        under = settings.underactuated_velocity_margin
+        self._v_max_under = self._v_max_full if under is None else params.speed_limit_array - np.asarray(under)
+        if np.any(self._v_max_full <= 0) or np.any(self._v_max_under <= 0):
             raise ValueError("velocity_margin leaves no room under the speed limits")
+        self.v_max = self._v_max_full
         self.q = np.asarray(settings.q_diag, dtype=float)
         self._failed: frozenset[int] = frozenset()
         self._pending_failed: frozenset[int] | None = None
@@ -189,6 +198,7 @@ class NNSQP:
             raise ValueError(f"x_ref must be ({N}, {NX}), got {x_ref.shape}")
         if self._pending_failed is not None:  # mode switches happen at a tick boundary
             self._failed, self._pending_failed = self._pending_failed, None
+            self.v_max = self._v_max_under if self._failed else self._v_max_full
         act = np.array([j for j in range(4) if j not in self._failed], dtype=int)
         m = len(act)
         lim = self.tau_max[act]
@@ -241,6 +251,7 @@ class NNSQP:
         vel_rows = (np.arange(N)[:, None] * NX + np.arange(4, 8)[None, :]).ravel()
 
         slowest = 0.0  # the longest QP iteration so far [s]
+        restore_tried = False
         out_of_time = False
         while iterations < s.max_iterations and not out_of_time:
             t0 = time.perf_counter()
@@ -255,6 +266,19 @@ class NNSQP:
             V = gamma[vel_rows]
             xv = X[1:, 4:8].ravel()
             allowed = np.maximum(v_max_flat, np.abs(xv))  # relaxed while restoring
+            over = np.abs(xv) > v_max_flat + FEAS_TOL
+            restore = bool(over.any()) and not restore_tried
+            if restore:
+                # Restoration step: the first QP of a tick whose plan leaves the box minimises the
+                # linearised excess alone, so the vehicle brakes as hard as the trust region allows
+                # instead of riding the limit. Later QPs track again within the excess left (an excess
+                # that cannot be removed, a failed sway thruster against a sway disturbance, must not
+                # stop the tracking).
+                restore_tried = True
+                Vo = V[over]
+                gap = np.sign(xv[over]) * v_max_flat[over] - xv[over]
+                P = Vo.T @ Vo + RESTORE_REG * np.eye(N * m)
+                qv = -(Vo.T @ gap)
             G = np.vstack([V, -V])
             hvec = np.concatenate([allowed - xv, allowed + xv])
             timings.build_qp_ms += 1e3 * (time.perf_counter() - t1)
@@ -288,6 +312,8 @@ class NNSQP:
                     continue
                 step_norm = float(np.max(np.abs(step) / scale)) if step.size else 0.0
                 if step_norm <= s.eps:
+                    if restore:
+                        break  # nothing to restore by: track instead
                     status = "converged"
                     break
                 U_c = np.clip(U + step.reshape(N, m), -lim, lim)
@@ -296,18 +322,24 @@ class NNSQP:
                 slowest = max(slowest, time.perf_counter() - t_it)
                 if viol <= FEAS_TOL:
                     ok = viol_c <= FEAS_TOL and J_c < J
-                else:  # feasibility restoration
-                    ok = viol_c < viol - FEAS_TOL or (viol_c <= FEAS_TOL)
+                elif restore:  # feasibility restoration: any reduction of the excess
+                    ok = viol_c < viol - FEAS_TOL
+                else:  # infeasible plan: track, never letting the excess grow
+                    ok = viol_c <= FEAS_TOL or (viol_c <= viol + FEAS_TOL and J_c < J)
                 if ok:
                     U, X, J, viol = U_c, X_c, J_c, viol_c
                     delta = min(delta * s.trust_grow, s.trust_max)
                     accepted_any = True
                     break
+                if restore:
+                    break  # one restoration attempt per tick, then track
                 delta *= s.trust_shrink
                 if delta < s.trust_min:
                     break
             if out_of_time:
                 break
+            if restore and not accepted_any:
+                continue
             if status == "converged" or not accepted_any:
                 if not accepted_any and status != "converged":
                     status = "trust_region" if delta < s.trust_min or iterations < s.max_iterations else status
