@@ -138,6 +138,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         transport=args.transport, lockstep=args.lockstep, start=args.start, log_path=args.log,
         summary_path=args.summary, can_interface=args.can_interface, can_channel=args.can_channel,
         state_source=args.state_source, max_wall_s=args.max_wall, quiet=args.quiet,
+        dither=False if args.no_dither else None,
     )
     if args.json:
         print(json.dumps(summary, indent=1))
@@ -228,6 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--can-channel", help="CAN channel (can0, ...)")
     p.add_argument("--lockstep", action="store_true",
                    help="the vehicle's clock waits for us (a lockstep SITL): one command per sample, no deadline")
+    p.add_argument("--no-dither", action="store_true", help="plain rounding of PWM / MANUAL_CONTROL commands")
     p.add_argument("--log", help="CSV, one row per tick (written as it goes)")
     p.add_argument("--summary", help="write the run's summary (JSON) here at the end")
     p.add_argument("--max-wall", type=float, help="stop after this many seconds of wall clock")

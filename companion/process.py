@@ -39,6 +39,7 @@ def run_companion(
     state_source: str | None = None,
     max_wall_s: float | None = None,
     quiet: bool = False,
+    dither: bool | None = None,
 ) -> dict[str, Any]:
     """Fly ``mission`` with ``model`` against the vehicle; returns the run's summary."""
     from dataclasses import replace
@@ -55,7 +56,7 @@ def run_companion(
     mis = load_mission(mission)
     cfg = load_companion_config(config, transport=transport, lockstep=lockstep or None,
                                 vehicle_address=parse_address(vehicle) if vehicle else None,
-                                state_source=state_source)
+                                state_source=state_source, dither=dither)
     if can_interface or can_channel:
         cfg = replace(cfg, can=replace(cfg.can, interface=can_interface or cfg.can.interface,
                                        channel=can_channel or cfg.can.channel))

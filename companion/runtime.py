@@ -59,6 +59,7 @@ class CompanionConfig:
     command_timeout_s: float = 1.0
     transport: str = "rc_override"
     refresh_s: float = 0.5
+    dither: bool = True
     can: CanSettings = field(default_factory=CanSettings)
     state_timeout_s: float = 1.0
     deadline_fraction: float = 0.5
@@ -94,6 +95,7 @@ def load_companion_config(path: str | Path | None = None, **overrides: Any) -> C
     out = root.section("output")
     transport = out.string("transport", choices=tuple(OUTPUTS))
     refresh = out.number("refresh_s", positive=True, maximum=2.5)
+    dither = out.boolean("dither")
     out.done()
     cs = root.section("can")
     try:
@@ -108,7 +110,7 @@ def load_companion_config(path: str | Path | None = None, **overrides: Any) -> C
     fs.done()
     root.done()
     cfg = CompanionConfig(v_addr, v_sys, v_comp, bind, sysid, compid, source, rate, retries, cmd_timeout,
-                          transport, refresh, can, timeout, frac)
+                          transport, refresh, dither, can, timeout, frac)
     return replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
 
 
@@ -187,7 +189,7 @@ class Companion:
                               f"T = {self.T} s must be a whole number of samples at {cfg.state_rate_hz} Hz")
         self.ep = Endpoint(cfg.bind, [cfg.vehicle_address], cfg.system_id, cfg.component_id, learn_peers=False)
         self.vehicle = (cfg.vehicle_system_id, cfg.vehicle_component_id)
-        self.output: Output = make_output(cfg.transport, self.ep, self.vehicle, full_scale, cfg.can)
+        self.output: Output = make_output(cfg.transport, self.ep, self.vehicle, full_scale, cfg.can, cfg.dither)
         self.assembler = StateAssembler(cfg.state_source)
         self.counters = Counters()
         self.log = log

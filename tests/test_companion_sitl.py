@@ -48,38 +48,48 @@ def companion_cmd(port: int, mission: Path, tmp_path: Path, *extra: str) -> list
             "--summary", str(tmp_path / "summary.json"), "--quiet", *extra]
 
 
-def test_mission_over_udp_in_lockstep_matches_in_process(tmp_path):
-    mission = mission_file(tmp_path)
+def _fly_lockstep(tmp_path: Path, mission: Path, *extra: str, watch: bool = False):
     sitl, (_, port) = start_sitl(["--scenario", "disturbed", "--mission", str(mission), "--lockstep"])
-    watcher = Client(("127.0.0.1", port))
+    watcher = Client(("127.0.0.1", port)) if watch else None
     try:
-        comp = subprocess.run(companion_cmd(port, mission, tmp_path, "--lockstep"), capture_output=True, text=True,
-                              timeout=120)
+        comp = subprocess.run(companion_cmd(port, mission, tmp_path, "--lockstep", *extra), capture_output=True,
+                              text=True, timeout=120)
         assert comp.returncode == 0, comp.stderr[-2000:]
-        # The vehicle was armed in MANUAL by the companion, and the companion announced itself.
-        hb = watcher.wait("HEARTBEAT", 2.0, lambda m: m.get_srcComponent() == 191, past=True)
-        assert hb is not None and hb.type == mav.MAV_TYPE_ONBOARD_CONTROLLER
-        assert watcher.wait("STATUSTEXT", 1.0, lambda m: "Arming" in m.text, past=True) is not None
+        if watcher is not None:
+            # The vehicle was armed in MANUAL by the companion, and the companion announced itself.
+            hb = watcher.wait("HEARTBEAT", 2.0, lambda m: m.get_srcComponent() == 191, past=True)
+            assert hb is not None and hb.type == mav.MAV_TYPE_ONBOARD_CONTROLLER
+            assert watcher.wait("STATUSTEXT", 1.0, lambda m: "Arming" in m.text, past=True) is not None
     finally:
-        watcher.close()
+        if watcher is not None:
+            watcher.close()
         stop_process(sitl)
     out, _ = sitl.communicate(timeout=10)
     assert sitl.returncode == 0 and '"event": "stopped"' in out  # clean shutdown
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["completed"] and summary["counters"]["failsafe_events"] == 0
     log = read_log(tmp_path / "ticks.csv")
-    udp_pos = np.column_stack([log.column(c) for c in ("x", "y", "z")])
-    # The same mission in-process, with the same command quantisation (RC override, 1 us) ...
+    return summary, np.column_stack([log.column(c) for c in ("x", "y", "z")])
+
+
+def test_mission_over_udp_in_lockstep_matches_in_process(tmp_path):
+    mission = mission_file(tmp_path)
+    # Plain rounding of each command to 1 us of PWM, in-process and over UDP: the same run, up to the
+    # float32 of the state fields on the wire.
+    summary, udp_pos = _fly_lockstep(tmp_path, mission, "--no-dither", watch=True)
     ref, ref_log = simulate("nn1", "disturbed", str(mission), encoding="rc_override")
     pos = np.column_stack([ref_log.column(c) for c in ("x", "y", "z")])
     assert len(pos) == len(udp_pos)
-    assert np.max(np.abs(pos - udp_pos)) < 1e-4  # float32 state on the wire is all that differs
+    assert np.max(np.abs(pos - udp_pos)) < 1e-4
     for a, b in zip(ref["phases"], summary["phases"]):
         assert np.max(np.abs(np.array(a["max_abs_err_m"]) - b["max_abs_err_m"])) < 1e-4
-    # Without the quantisation (1 us of PWM = 0.5 N of surge) the errors move by a few millimetres.
-    plain, _ = simulate("nn1", "disturbed", str(mission))
+    # With the default error-feedback quantisation, the UDP run tracks as the unquantised in-process one.
+    summary, udp_pos = _fly_lockstep(tmp_path, mission)
+    plain, plain_log = simulate("nn1", "disturbed", str(mission))
+    pos = np.column_stack([plain_log.column(c) for c in ("x", "y", "z")])
+    assert np.max(np.abs(pos - udp_pos)) < 2e-3
     for a, b in zip(plain["phases"], summary["phases"]):
-        assert np.max(np.abs(np.array(a["max_abs_err_m"]) - b["max_abs_err_m"])) < 5e-3
+        assert np.max(np.abs(np.array(a["max_abs_err_m"]) - b["max_abs_err_m"])) < 1e-3
 
 
 def test_sway_failure_injected_mid_mission(tmp_path):
@@ -197,10 +207,11 @@ def test_demo_merges_the_sitl_truth_and_writes_figures(tmp_path):
     assert summary["completed"] and summary["transport"] == "udp" and summary["wall_s"] > 0
     assert set(summary) >= {"phases", "violations", "tick_ms", "sqp_iterations", "qp_solver", "model", "scenario"}
     log = read_log(tmp_path / "demo" / "nn1-disturbed-udp.csv")
-    _, ref_log = simulate("nn1", "disturbed", str(mission), encoding="rc_override")
+    _, ref_log = simulate("nn1", "disturbed", str(mission))
     # The disturbance the SITL applied over each tick, merged from its log, is the in-process one.
-    for c in ("d_x", "d_y", "d_n", "tau_x"):
-        assert np.allclose(log.column(c), ref_log.column(c), atol=1e-3), c
+    for c in ("d_x", "d_y", "d_z", "d_n"):
+        assert np.allclose(log.column(c), ref_log.column(c), atol=1e-6), c
+    assert np.allclose(log.column("tau_x"), ref_log.column("tau_x"), atol=2.0)  # the thrust the plant got
     assert list((tmp_path / "demo").glob("fig2-*.png"))
 
 
@@ -217,7 +228,7 @@ def test_other_state_source_and_output(tmp_path, extra):
         stop_process(sitl)
     summary = json.loads((tmp_path / "summary.json").read_text())
     encoding = "manual_control" if "manual_control" in extra else "rc_override"
-    ref, _ = simulate("nn1", "disturbed", str(mission), encoding=encoding)
+    ref, _ = simulate("nn1", "disturbed", str(mission))
     assert summary["completed"] and summary["output"] == encoding
     for a, b in zip(ref["phases"], summary["phases"]):
         assert np.max(np.abs(np.array(a["max_abs_err_m"]) - b["max_abs_err_m"])) < 1e-3
@@ -267,3 +278,68 @@ def test_slow_solve_falls_back_on_time_and_heartbeat_goes_on(tmp_path):
     assert gaps.max() < 1.0  # commands kept going out through the 2.5 s solve
     assert all(np.all(np.abs(tau) <= params.thrust_limit_array) for _, tau in sent)
     assert np.diff(hb).max() < 1.6  # and the heartbeat kept its 1 Hz
+
+
+def test_bad_state_goes_neutral_and_recovers(tmp_path):
+    """A vehicle that streams a NaN state, then a clock that runs backwards, then good state again."""
+    from companion.config import load_controller, load_mission, load_vehicle
+    from companion.core.autopilot import Autopilot
+    from companion.link import thrust
+    from companion.link.mavlink import Endpoint
+    from companion.runtime import Companion, CompanionConfig
+    from companion.sim import load_dt_model
+
+    params = load_vehicle()
+    mission = load_mission(mission_file(tmp_path, hold=30.0))
+    ctrl = load_controller("nn1")
+    ap = Autopilot(load_dt_model("nn1", params), params, ctrl.nmpc, mission, ctrl.observer_gain, ctrl.observer_bound)
+    vehicle = Endpoint(system_id=1, component_id=1)
+    comp = Companion(CompanionConfig(vehicle_address=vehicle.address, state_timeout_s=5.0), ap,
+                     params.full_scale_array)
+    th = threading.Thread(target=lambda: comp.run(start=True, max_wall_s=20), daemon=True)
+    th.start()
+    enc = vehicle.encoder
+    overrides, texts = [], []
+
+    def serve(seconds: float, state=None, t_us=None) -> None:
+        end = time.monotonic() + seconds
+        next_send = 0.0
+        while time.monotonic() < end:
+            if time.monotonic() >= next_send:  # 8 samples of 0.125 s per second of wall clock
+                next_send = time.monotonic() + 0.125
+                vehicle.send(enc.heartbeat_encode(12, 3, 1 | 128, 19, 4))
+                if state is not None:
+                    x, q = state, [1.0, 0.0, 0.0, 0.0]
+                    vehicle.send(enc.odometry_encode(t_us[0], 1, 12, x[0], x[1], x[2], q, x[4], x[5], x[6], 0, 0,
+                                                     x[7], [float("nan")] * 21, [float("nan")] * 21, 0, 0, 100))
+                    t_us[0] += 125_000
+            for rx in vehicle.poll(0.02):
+                m = rx.msg
+                if m.get_type() == "COMMAND_LONG":
+                    vehicle.send(enc.command_ack_encode(m.command, 0), rx.addr)
+                elif m.get_type() == "RC_CHANNELS_OVERRIDE":
+                    overrides.append([m.chan5_raw, m.chan6_raw, m.chan3_raw, m.chan4_raw])
+                elif m.get_type() == "STATUSTEXT":
+                    texts.append(m.text)
+
+    try:
+        clock = [0]
+        good = np.r_[mission.start_position, 0.0, 0.0, 0.0, 0.0, 0.0]
+        good[2] += 0.5  # below the hold point: the controller pushes up, away from neutral
+        serve(2.0, good, clock)
+        assert overrides and overrides[-1] != [1500, 1500, 1500, 1500]
+        serve(0.5, np.full(8, np.nan), clock)
+        assert any("failsafe: state not finite" in t for t in texts)
+        assert overrides[-1] == [1500, 1500, 1500, 1500]  # neutral: the vehicle is buoyant and rises
+        serve(1.0, good, clock)
+        assert any("failsafe cleared" in t for t in texts)
+        assert overrides[-1] != [1500, 1500, 1500, 1500]
+        back = [clock[0] - 1_000_000]
+        serve(0.5, good, back)
+        assert any("ran backwards" in t for t in texts) and overrides[-1] == [1500, 1500, 1500, 1500]
+        assert all(thrust.PWM_MIN <= v <= thrust.PWM_MAX for o in overrides for v in o)
+    finally:
+        comp.stop()
+        th.join(timeout=10)
+        vehicle.close()
+    assert comp.counters.bad_states >= 1 and comp.counters.backwards >= 1

@@ -8,7 +8,7 @@ from companion.models_io import MODELS_DIR, load_model
 from companion.training.pipeline import load_dataset
 
 SHIPPED = [("nn1", 1.0, 48), ("nn2", 0.25, 40)] + [
-    (n, T, h) for n, T, h in (("nn1-large", 1.0, 96), ("nn2-large", 0.25, 80)) if (MODELS_DIR / f"{n}.json").exists()
+    (n, T, h) for n, T, h in (("nn1-large", 1.0, 128), ("nn2-large", 0.25, 80)) if (MODELS_DIR / f"{n}.json").exists()
 ]
 
 

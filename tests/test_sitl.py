@@ -94,13 +94,11 @@ def test_fault_injection_by_parameter_is_reported_by_esc_info():
         c = Client(v.ep.address)
         try:
             c.wait("HEARTBEAT")
-            names = set()
             c.send(c.ep.encoder.param_request_list_encode(1, 1))
-            end = time.monotonic() + 3
-            while time.monotonic() < end and "SIM_THR_Y_FAIL" not in names:
-                m = c.wait("PARAM_VALUE", 1.0)
-                if m:
-                    names.add(mavlink.param_id(m))
+            last = c.wait("PARAM_VALUE", 3.0, lambda m: m.param_index == m.param_count - 1)
+            assert last is not None
+            names = {mavlink.param_id(m) for m in c.inbox if m.get_type() == "PARAM_VALUE"}
+            assert len(names) == last.param_count
             assert {"SIM_SPEEDUP", "MAV_GCS_SYSID", "RC_OVERRIDE_TIME", "SIM_THR_Y_FAIL"} <= names
             pv = c.param_set("SIM_THR_Y_FAIL", 1)
             assert pv.param_value == 1.0

@@ -62,3 +62,13 @@ def test_force_mapping_uses_full_scale():
     assert np.allclose(thrust.normalise(tau * 10, FS), np.sign(tau))  # saturates
     q = thrust.quantisation(FS)
     assert np.allclose(q["rc_override"], FS / 400)
+
+
+@given(st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4), st.integers(2, 16))
+def test_error_feedback_mean_is_within_a_fraction_of_a_step(values, k):
+    n = np.array(values)
+    q = thrust.ErrorFeedback(np.full(4, 400.0))
+    sent = np.array([q(n) for _ in range(k)])
+    assert np.all(np.abs(sent) <= 1.0)
+    assert np.all(np.abs(np.round(sent * 400) - sent * 400) < 1e-9)  # every value is a whole step
+    assert np.max(np.abs(sent.mean(axis=0) - n)) <= 1.0 / (400 * k) + 1e-12

@@ -30,15 +30,20 @@ class Output(Protocol):
 
 
 class RcOverrideOutput:
-    """RC_CHANNELS_OVERRIDE: ch5 forward, ch6 lateral, ch3 throttle (up), ch4 yaw; 1 us steps."""
+    """RC_CHANNELS_OVERRIDE: ch5 forward, ch6 lateral, ch3 throttle (up), ch4 yaw; 1 us steps.
+
+    ``dither``: error-feedback quantisation across the refreshes of a tick (see thrust.ErrorFeedback).
+    """
 
     name = "rc_override"
 
-    def __init__(self, ep: Endpoint, target: tuple[int, int], full_scale: np.ndarray) -> None:
+    def __init__(self, ep: Endpoint, target: tuple[int, int], full_scale: np.ndarray, dither: bool = True) -> None:
         self.ep, self.target, self.full_scale = ep, target, np.asarray(full_scale, dtype=float)
+        self.dither = thrust.ErrorFeedback(np.full(4, float(thrust.PWM_SPAN))) if dither else None
 
     def send(self, tau: np.ndarray) -> None:
-        chans = thrust.to_rc_channels(thrust.normalise(tau, self.full_scale))
+        n = thrust.normalise(tau, self.full_scale)
+        chans = thrust.to_rc_channels(self.dither(n) if self.dither is not None else n)
         self.ep.send(self.ep.encoder.rc_channels_override_encode(self.target[0], self.target[1], *chans))
 
     def applied(self, tau: np.ndarray) -> np.ndarray:
@@ -53,11 +58,14 @@ class ManualControlOutput:
 
     name = "manual_control"
 
-    def __init__(self, ep: Endpoint, target: tuple[int, int], full_scale: np.ndarray) -> None:
+    def __init__(self, ep: Endpoint, target: tuple[int, int], full_scale: np.ndarray, dither: bool = True) -> None:
         self.ep, self.target, self.full_scale = ep, target, np.asarray(full_scale, dtype=float)
+        steps = np.array([thrust.MANUAL_SPAN, thrust.MANUAL_SPAN, 500.0, thrust.MANUAL_SPAN])
+        self.dither = thrust.ErrorFeedback(steps) if dither else None
 
     def send(self, tau: np.ndarray) -> None:
-        x, y, z, r = thrust.to_manual_control(thrust.normalise(tau, self.full_scale))
+        n = thrust.normalise(tau, self.full_scale)
+        x, y, z, r = thrust.to_manual_control(self.dither(n) if self.dither is not None else n)
         self.ep.send(self.ep.encoder.manual_control_encode(self.target[0], x, y, z, r, 0))
 
     def applied(self, tau: np.ndarray) -> np.ndarray:
@@ -97,12 +105,13 @@ OUTPUTS: dict[str, str] = {
 }
 
 
-def make_output(name: str, ep: Endpoint, target: tuple[int, int], full_scale: np.ndarray, can_settings=None) -> Output:
+def make_output(name: str, ep: Endpoint, target: tuple[int, int], full_scale: np.ndarray, can_settings=None,
+                dither: bool = True) -> Output:
     """The transport ``name``; an unknown name is an error that lists the known ones."""
     if name == "rc_override":
-        return RcOverrideOutput(ep, target, full_scale)
+        return RcOverrideOutput(ep, target, full_scale, dither)
     if name == "manual_control":
-        return ManualControlOutput(ep, target, full_scale)
+        return ManualControlOutput(ep, target, full_scale, dither)
     if name in ("can_array", "can_raw"):
         from dataclasses import replace
 

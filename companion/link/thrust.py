@@ -129,3 +129,29 @@ def round_trip(tau: np.ndarray, encoding: str, full_scale: np.ndarray) -> np.nda
     else:
         raise ValueError(f"unknown encoding {encoding!r}; known: {', '.join(ENCODINGS)}")
     return denormalise(back, fs)
+
+
+class ErrorFeedback:
+    """Error-feedback (sigma-delta) quantisation of a demand that is resent several times per tick.
+
+    Each call rounds the demand plus the rounding error carried from the previous call, so the mean of
+    the quantised demands over K refreshes is within 1/K of a step of the demand: with 8 samples per
+    NN-1 tick, 1 us of PWM (0.5 N of surge) becomes 0.06 N on average over the tick.
+
+    Args:
+        steps: quantisation steps per unit of normalised demand, per axis (400 for PWM).
+    """
+
+    def __init__(self, steps: np.ndarray) -> None:
+        self.steps = np.asarray(steps, dtype=float)
+        self.error = np.zeros_like(self.steps)
+
+    def __call__(self, n: np.ndarray) -> np.ndarray:
+        n = np.clip(np.where(np.isfinite(n), n, 0.0), -1.0, 1.0)
+        v = n * self.steps + self.error
+        q = np.clip(np.round(v), -self.steps, self.steps)
+        self.error = np.clip(v - q, -1.0, 1.0)
+        return q / self.steps
+
+    def reset(self) -> None:
+        self.error[:] = 0.0
