@@ -11,7 +11,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	# The CPU build of torch from this machine's disk first, so the range in pyproject.toml is met.
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[train,dev]'
+	# bench: CasADi (the benchmark's peer) and py-spy; the companion itself needs neither.
+	$(PY) -m pip install -q -e '.[train,dev,bench]'
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -49,12 +49,27 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         def progress(text: str) -> None:
             print(f"  {text} ...", file=sys.stderr, flush=True)
 
+        import os
+
         horizons = tuple(int(n) for n in args.horizons.split(",")) if args.horizons else (
             (10, 40) if args.quick else bench_mpc.HORIZONS)
-        res = bench_mpc.run(models=tuple(args.models.split(",")), horizons=horizons,
-                            backends=args.backends.split(",") if args.backends else None,
-                            phase3_s=args.phase3_s if args.phase3_s else (30.0 if args.quick else 120.0),
-                            progress=progress)
+        # Some solvers' C code prints banners on stdout; keep stdout for the JSON alone.
+        sys.stdout.flush()
+        saved = os.dup(1)
+        os.dup2(2, 1)
+        try:
+            res = bench_mpc.run(models=tuple(args.models.split(",")), horizons=horizons,
+                                backends=args.backends.split(",") if args.backends else None,
+                                phase3_s=args.phase3_s if args.phase3_s else (30.0 if args.quick else 120.0),
+                                formulations=tuple(args.formulations.split(",")),
+                                peers=tuple(p for p in args.peers.split(",") if p),
+                                progress=progress)
+        finally:
+            sys.stdout.flush()
+            os.dup2(saved, 1)
+            os.close(saved)
+        if args.plot:
+            bench_mpc.plot_horizons(res, args.plot)
         print(json.dumps(res, indent=1) if args.json else bench_mpc.format_table(res))
         return 0
     raise SystemExit(f"unknown benchmark {args.what!r}")
@@ -193,6 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--horizons", help="mpc: comma-separated N (default 10,20,40,80,160)")
     p.add_argument("--backends", help="mpc: QP backends (default every installed one)")
     p.add_argument("--phase3-s", type=float, help="mpc: seconds of Phase 3 flown (default 120)")
+    p.add_argument("--formulations", default="condensed,sparse", help="mpc: condensed, sparse")
+    p.add_argument("--peers", default="rk4-sqp,casadi-ipopt", help="mpc: peers to run beside ours ('' for none)")
+    p.add_argument("--plot", help="mpc: write the tick-time-against-N figure (PNG) here")
     p.add_argument("--models-dir", help="folder with the model files (default config/models)")
     p.set_defaults(func=_cmd_bench)
 

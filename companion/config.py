@@ -139,6 +139,7 @@ def load_controller(model: str, path: str | Path | None = None, **overrides: Any
         velocity_margin=pick("velocity_margin", "vector", 4, nonnegative=True),
         underactuated_velocity_margin=pick("underactuated_velocity_margin", "vector", 4, nonnegative=True),
         qp_backend=pick("qp_backend", "string"),
+        formulation=pick("formulation", "string", "condensed", choices=("condensed", "sparse")),
     )
     fields.update({k: v for k, v in overrides.items() if v is not None})
     try:

@@ -35,10 +35,18 @@ LOG_COLUMNS = (
 
 
 def load_dt_model(name: str, params):
-    """``nn1``/``nn2``/... from config/models, or ``rk4`` / ``rk4-T0.25`` (RK4 baseline, h = T)."""
+    """``nn1``/``nn2``/... from config/models, or ``rk4-T1-h0.25`` (RK4 baseline: step T, substep h).
+
+    ``rk4`` alone is T = h = 1; ``rk4-T0.25`` is T = h = 0.25.
+    """
     if name.startswith("rk4"):
-        T = float(name.split("-T")[1]) if "-T" in name else 1.0
-        return RK4DTModel(Dynamics(params), T, T)
+        fields = dict(f[0:1] and (f[0], f[1:]) for f in name.split("-")[1:])
+        try:
+            T = float(fields.get("T", 1.0))
+            h = float(fields.get("h", T))
+        except ValueError:
+            raise ValueError(f"bad RK4 model name {name!r}: expected rk4-T<step>-h<substep>") from None
+        return RK4DTModel(Dynamics(params), T, h)
     return load_model(resolve_model_path(name)).model
 
 
@@ -63,6 +71,8 @@ def simulate(
     encoding: str = "none",
     controller: dict[str, Any] | None = None,
     on_tick=None,
+    solver=None,
+    deadline_fraction: float | None = None,
 ) -> tuple[dict[str, Any], SimLog]:
     """Run the mission; returns the summary (the ``--json`` object) and the per-tick log.
 
@@ -70,6 +80,9 @@ def simulate(
     ``manual_control``, ``can_array``, ``can_raw``), to see what its quantisation does.
     ``controller``: overrides of controller.toml's settings (``velocity_margin=...``, ...).
     ``on_tick``: called with each tick's ``TickOutput`` (benchmarks read the timings there).
+    ``solver``: ``solver(model, params, settings)`` -> the MPC to use instead of NNSQP (benchmark peers).
+    ``deadline_fraction``: give each tick's solve this fraction of T of wall clock (as the companion does
+    in real time); None: unbounded, which keeps runs reproducible.
     """
     from companion.link.thrust import round_trip
 
@@ -84,7 +97,8 @@ def simulate(
     x0[:3] = mis.start_position
     x0[3] = mis.start_yaw
     plant = Plant(params, scen.make_disturbance(), scen.faults, x0=x0)
-    ap = Autopilot(model, params, ctrl.nmpc, mis, ctrl.observer_gain, ctrl.observer_bound)
+    mpc = solver(model, params, ctrl.nmpc) if solver is not None else None
+    ap = Autopilot(model, params, ctrl.nmpc, mis, ctrl.observer_gain, ctrl.observer_bound, mpc=mpc)
     failed_now: set[int] = set()
     T = model.T
     rows: list[list[Any]] = []
@@ -98,7 +112,7 @@ def simulate(
         if failed != failed_now:
             ap.set_failed_axes(failed)
             failed_now = failed
-        out = ap.tick(t, x)
+        out = ap.tick(t, x, None if deadline_fraction is None else deadline_fraction * T)
         if on_tick is not None:
             on_tick(out)
         if out.finished:

@@ -141,3 +141,56 @@ def test_underactuated_margin_applies_only_with_a_failed_thruster(nn2, params):
     mpc.set_failed_axes(set())
     mpc.solve(x0, ref, np.zeros(4))
     assert mpc.v_max[1] == pytest.approx(params.speed_limits[1] - 0.04)
+
+
+SPARSE_BACKENDS = [b for b in ("osqp", "clarabel", "piqp", "proxqp", "highs") if b in available_backends()]
+
+
+@pytest.mark.parametrize("backend", SPARSE_BACKENDS)
+def test_sparse_formulation_gives_the_condensed_step(nn2, params, backend):
+    """States as variables (banded) or eliminated (dense): the same QP, the same step dU."""
+    from companion.core.nmpc import build_condensed_qp, build_sparse_qp, with_input_bounds
+    from companion.core.qp import scale_variables
+
+    rng = np.random.default_rng(3)
+    N, m = 8, 4
+    x, tau = random_states(rng, N, params)
+    A, B, _ = nn2.linearize(x, tau)
+    err = rng.normal(scale=0.3, size=N * 8)
+    q_flat = np.tile([1, 1, 1, 1, 0.1, 0.1, 0.1, 0.1], N)
+    du_ref = rng.normal(scale=5, size=N * m)
+    xv = rng.uniform(-0.05, 0.05, N * 4)
+    allowed = np.tile(params.speed_limit_array - 0.02, N)
+    vel_rows = (np.arange(N)[:, None] * 8 + np.arange(4, 8)[None, :]).ravel()
+    scale = np.tile(params.thrust_limit_array, N)
+    lb, ub = -0.3 * scale, 0.3 * scale
+    dense = with_input_bounds(build_condensed_qp(condense(A, B), vel_rows, err, q_flat, 1e-3, du_ref, xv, allowed,
+                                                 None, np.zeros(N * 4)), lb, ub)
+    banded = with_input_bounds(build_sparse_qp(A, B, err, q_flat, 1e-3, du_ref, xv, allowed, None,
+                                               np.zeros(N * 4)), lb, ub)
+    ref = scale * solve(scale_variables(dense, scale), "daqp").x
+    d = np.concatenate([scale, np.ones(N * 8)])
+    got = (d * solve(scale_variables(banded, d), backend).x)[: N * m]
+    assert np.max(np.abs(got - ref) / scale) < (1e-3 if backend == "osqp" else 1e-4)  # OSQP: first order
+
+
+def test_sparse_formulation_tracks_like_condensed():
+    mission = load_mission("paper")
+    a, _ = simulate("nn2", "disturbed", mission, phases=1, max_time_s=60)
+    b, _ = simulate("nn2", "disturbed", mission, phases=1, max_time_s=60, qp_backend="piqp",
+                    controller={"formulation": "sparse"})
+    assert b["violations"]["velocity"] == 0
+    t_a, t_b = a["phases"][0], b["phases"][0]
+    assert np.max(np.abs(np.array(t_a["max_abs_err_m"]) - t_b["max_abs_err_m"])) < 2e-3
+
+
+def test_qp_answer_that_breaks_a_constraint_is_refused():
+    from companion.core.qp import QPError, constraint_excess
+
+    prob = QPProblem(P=np.eye(2), q=np.array([-1.0, -1.0]), G=np.array([[1.0, 1.0]]), h=np.array([1.0]))
+    assert constraint_excess(prob, np.array([0.5, 0.5])) == 0.0
+    assert constraint_excess(prob, np.array([1.0, 1.0])) == pytest.approx(1.0)
+    x = solve(prob, "daqp").x
+    assert constraint_excess(prob, x) < 1e-9
+    with pytest.raises(QPError):  # a trivially infeasible problem: no backend may hand back a point
+        solve(QPProblem(P=np.eye(1), q=np.zeros(1), lb=np.array([1.0]), ub=np.array([0.0])), "quadprog")

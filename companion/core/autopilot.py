@@ -42,11 +42,13 @@ class Autopilot:
         mission: Mission,
         observer_gain: float,
         observer_bound: tuple[float, ...],
+        mpc=None,
     ) -> None:
         self.model = model
         self.params = params
         self.settings = settings
-        self.mpc = NNSQP(model, params, settings)
+        # ``mpc``: any object with NNSQP's solve / set_failed_axes / reset / advance_plan (a benchmark peer).
+        self.mpc = mpc if mpc is not None else NNSQP(model, params, settings)
         self.dynamics = Dynamics(params)
         self.observer = InputDisturbanceObserver(model, observer_gain, np.asarray(observer_bound))
         self.runner = MissionRunner(mission)

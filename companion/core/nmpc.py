@@ -22,12 +22,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.core.dtmodel import NX, DTModel
-from companion.core.qp import QPError, QPProblem, check_backend, solve
+from companion.core.qp import QPError, QPProblem, check_backend, scale_variables, solve
 from companion.core.vehicle import VehicleParams
 
 FEAS_TOL = 1e-9
 #: Regularisation of the restoration QP (its objective is the velocity excess in (m/s)^2).
 RESTORE_REG = 1e-8
+#: How the QP of each SQP iteration is posed: states eliminated (dense, N^2) or kept (banded, N).
+FORMULATIONS = ("condensed", "sparse")
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,7 @@ class NMPCSettings:
             large sway back-off keeps the plant inside (4b) when the sway thruster can counter a
             disturbance jump; without that thruster it cannot be enforced and only hampers tracking.
         qp_backend: qpsolvers backend name.
+        formulation: ``condensed`` (dense QP in dU, for small N) or ``sparse`` (dU and dX, banded).
     """
 
     horizon: int = 10
@@ -65,6 +68,7 @@ class NMPCSettings:
     velocity_margin: tuple[float, float, float, float] = (0.02, 0.006, 0.02, 0.02)
     underactuated_velocity_margin: tuple[float, float, float, float] | None = None
     qp_backend: str = "daqp"
+    formulation: str = "condensed"
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
@@ -78,6 +82,8 @@ class NMPCSettings:
         if not 0 <= self.input_margin < 1:
             raise ValueError("input_margin must be in [0, 1)")
         check_backend(self.qp_backend)
+        if self.formulation not in FORMULATIONS:
+            raise ValueError(f"formulation must be one of {', '.join(FORMULATIONS)}, got {self.formulation!r}")
 
 
 @dataclass
@@ -258,29 +264,26 @@ class NNSQP:
             A, B, _ = self.model.linearize(X[:-1], full(U))
             t1 = time.perf_counter()
             timings.linearize_ms += 1e3 * (t1 - t0)
-            gamma = condense(A, B[:, :, act])  # d X[1:] / d U, (N*8, N*m)
             err = (X[1:] - x_ref).ravel()
             u_flat = U.ravel()
-            P = gamma.T @ (q_flat[:, None] * gamma) + r * np.eye(N * m)
-            qv = gamma.T @ (q_flat * err) + r * (u_flat - u_d.ravel())
-            V = gamma[vel_rows]
             xv = X[1:, 4:8].ravel()
             allowed = np.maximum(v_max_flat, np.abs(xv))  # relaxed while restoring
             over = np.abs(xv) > v_max_flat + FEAS_TOL
             restore = bool(over.any()) and not restore_tried
-            if restore:
-                # Restoration step: the first QP of a tick whose plan leaves the box minimises the
-                # linearised excess alone, so the vehicle brakes as hard as the trust region allows
-                # instead of riding the limit. Later QPs track again within the excess left (an excess
-                # that cannot be removed, a failed sway thruster against a sway disturbance, must not
-                # stop the tracking).
-                restore_tried = True
-                Vo = V[over]
-                gap = np.sign(xv[over]) * v_max_flat[over] - xv[over]
-                P = Vo.T @ Vo + RESTORE_REG * np.eye(N * m)
-                qv = -(Vo.T @ gap)
-            G = np.vstack([V, -V])
-            hvec = np.concatenate([allowed - xv, allowed + xv])
+            # Restoration step: the first QP of a tick whose plan leaves the box minimises the
+            # linearised excess alone, so the vehicle brakes as hard as the trust region allows instead
+            # of riding the limit. Later QPs track again within the excess left (an excess that cannot
+            # be removed, a failed sway thruster against a sway disturbance, must not stop tracking).
+            restore_tried |= restore
+            gap = np.where(over, np.sign(xv) * v_max_flat - xv, 0.0)
+            if s.formulation == "sparse":
+                base = build_sparse_qp(A, B[:, :, act], err, q_flat, r, u_flat - u_d.ravel(), xv, allowed,
+                                       over if restore else None, gap)
+            else:
+                base = build_condensed_qp(condense(A, B[:, :, act]), vel_rows, err, q_flat, r,
+                                          u_flat - u_d.ravel(), xv, allowed, over if restore else None, gap)
+            n_u = N * m
+            var_scale = scale if s.formulation == "condensed" else np.concatenate([scale, np.ones(N * NX)])
             timings.build_qp_ms += 1e3 * (time.perf_counter() - t1)
 
             accepted_any = False
@@ -292,15 +295,11 @@ class NNSQP:
                     break
                 iterations += 1
                 tr = delta * scale
-                prob = QPProblem(
-                    P=P, q=qv, G=G, h=hvec,
-                    lb=np.maximum(-scale - u_flat, -tr),
-                    ub=np.minimum(scale - u_flat, tr),
-                )
+                prob = with_input_bounds(base, np.maximum(-scale - u_flat, -tr), np.minimum(scale - u_flat, tr))
                 t2 = time.perf_counter()
                 try:
-                    sol = solve(prob, s.qp_backend)
-                    step = sol.x
+                    sol = solve(scale_variables(prob, var_scale), s.qp_backend)
+                    step = (var_scale * sol.x)[:n_u]
                 except QPError:
                     qp_failures += 1
                     step = None
@@ -351,6 +350,79 @@ class NNSQP:
         self._plan = plan
         tau = np.clip(plan[0], -self.params.thrust_limit_array, self.params.thrust_limit_array)
         return SolveResult(tau, plan.copy(), X, iterations, status, viol, J, qp_failures, timings)
+
+
+def build_condensed_qp(gamma, vel_rows, err, q_flat, r, du_ref, xv, allowed, restore_mask, gap) -> QPProblem:
+    """The QP (14) in the step dU = U - U_bar, condensed: the states eliminated through Gamma.
+
+    Args:
+        gamma: d X(1..N) / d U (N*8, N*m), from :func:`condense`.
+        vel_rows: the rows of gamma that are velocities.
+        err: X(1..N) - X_ref flattened (N*8,); q_flat: the diagonal of Q over the horizon.
+        r: the input weight; du_ref: U_bar - U_d flattened.
+        xv, allowed: the predicted velocities and their (possibly relaxed) bounds, flattened.
+        restore_mask: velocity entries to pull back to the box (restoration step) or None.
+        gap: per velocity entry, the change that reaches the box.
+
+    The input bounds (box and trust region) are added by :func:`with_input_bounds`.
+    """
+    n_u = gamma.shape[1]
+    V = gamma[vel_rows]
+    if restore_mask is not None:
+        Vo = V[restore_mask]
+        P = Vo.T @ Vo + RESTORE_REG * np.eye(n_u)
+        q = -(Vo.T @ gap[restore_mask])
+    else:
+        P = gamma.T @ (q_flat[:, None] * gamma) + r * np.eye(n_u)
+        q = gamma.T @ (q_flat * err) + r * du_ref
+    G = np.vstack([V, -V])
+    h = np.concatenate([allowed - xv, allowed + xv])
+    return QPProblem(P=P, q=q, G=G, h=h)
+
+
+def build_sparse_qp(A, B, err, q_flat, r, du_ref, xv, allowed, restore_mask, gap) -> QPProblem:
+    """The same QP with the state steps dX(1..N) kept as variables: z = (dU, dX).
+
+    dX(i+1) = A_i dX(i) + B_i dU(i) (dX(0) = 0) are equality rows, the velocity constraints become
+    bounds on dX, and the Hessian is diagonal: the problem is banded and its size grows linearly in N,
+    where the condensed one grows as N^2. Shapes: A (N, 8, 8), B (N, 8, m).
+    """
+    from scipy import sparse
+
+    N, n, m = B.shape
+    n_u, n_x = N * m, N * n
+    # Equalities: dX_i - A_i dX_{i-1} - B_i dU_i = 0.
+    ib, rb, cb = np.meshgrid(np.arange(N), np.arange(n), np.arange(m), indexing="ij")
+    rows_b, cols_b, vals_b = (ib * n + rb).ravel(), (ib * m + cb).ravel(), -B.ravel()
+    ia, ra, ca = np.meshgrid(np.arange(1, N), np.arange(n), np.arange(n), indexing="ij")
+    rows_a, cols_a, vals_a = (ia * n + ra).ravel(), (n_u + (ia - 1) * n + ca).ravel(), -A[1:].ravel()
+    eye = np.arange(n_x)
+    Aeq = sparse.csc_matrix((np.concatenate([vals_b, vals_a, np.ones(n_x)]),
+                             (np.concatenate([rows_b, rows_a, eye]), np.concatenate([cols_b, cols_a, n_u + eye]))),
+                            shape=(n_x, n_u + n_x))
+    vel = (np.arange(N)[:, None] * n + np.arange(4, 8)[None, :]).ravel()
+    if restore_mask is not None:
+        hx = np.full(n_x, RESTORE_REG)
+        hx[vel[restore_mask]] = 1.0
+        P = sparse.diags(np.concatenate([np.full(n_u, RESTORE_REG), hx])).tocsc()
+        qx = np.zeros(n_x)
+        qx[vel[restore_mask]] = -gap[restore_mask]
+        q = np.concatenate([np.zeros(n_u), qx])
+    else:
+        P = sparse.diags(np.concatenate([np.full(n_u, r), q_flat])).tocsc()
+        q = np.concatenate([r * du_ref, q_flat * err])
+    lb, ub = np.full(n_u + n_x, -np.inf), np.full(n_u + n_x, np.inf)
+    lb[n_u + vel], ub[n_u + vel] = -allowed - xv, allowed - xv
+    return QPProblem(P=P, q=q, A=Aeq, b=np.zeros(n_x), lb=lb, ub=ub)
+
+
+def with_input_bounds(base: QPProblem, lb_u: np.ndarray, ub_u: np.ndarray) -> QPProblem:
+    """``base`` with the bounds on dU (the first variables) set; bounds on other variables kept."""
+    if base.lb is None:
+        return QPProblem(base.P, base.q, base.G, base.h, lb_u, ub_u, base.A, base.b)
+    k = len(lb_u)
+    return QPProblem(base.P, base.q, base.G, base.h, np.concatenate([lb_u, base.lb[k:]]),
+                     np.concatenate([ub_u, base.ub[k:]]), base.A, base.b)
 
 
 def condense(A: np.ndarray, B: np.ndarray) -> np.ndarray:

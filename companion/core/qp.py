@@ -1,7 +1,8 @@
 """Dense QP problems and their backends (through qpsolvers).
 
-``QPProblem`` is a plain, printable data object (minimise 1/2 x'Px + q'x s.t. Gx <= h, lb <= x <= ub);
-:func:`solve` hands it to a named backend. Unknown names are answered with the installed ones;
+``QPProblem`` is a plain, printable data object (minimise 1/2 x'Px + q'x s.t. Gx <= h, Ax = b,
+lb <= x <= ub; the matrices dense arrays or scipy sparse); :func:`solve` hands it to a named backend,
+dense to the dense solvers, CSC to the sparse ones. Unknown names are answered with the installed ones;
 third-party failures are re-raised as :class:`QPError` carrying the problem and the status.
 """
 
@@ -15,7 +16,9 @@ from functools import lru_cache
 import numpy as np
 
 #: Backends offered, in order of preference when several are installed.
-PREFERRED = ("daqp", "quadprog", "proxqp", "clarabel", "osqp", "highs")
+PREFERRED = ("daqp", "quadprog", "proxqp", "piqp", "clarabel", "osqp", "highs")
+#: Wall-clock limit given to HiGHS per QP [s].
+HIGHS_TIME_LIMIT_S = 0.5
 #: Other names users know backends by.
 ALIASES = {"proxsuite": "proxqp"}
 
@@ -28,10 +31,38 @@ class QPProblem:
     h: np.ndarray | None = None
     lb: np.ndarray | None = None
     ub: np.ndarray | None = None
+    A: np.ndarray | None = None
+    b: np.ndarray | None = None
 
     @property
     def n(self) -> int:
         return int(self.q.shape[0])
+
+
+def scale_variables(problem: QPProblem, d: np.ndarray) -> QPProblem:
+    """The same problem in y = x / d (x = d * y): P' = D P D, q' = D q, G' = G D, A' = A D.
+
+    The SQP's variables are forces of up to 200 N, so P is ~1e-4 and q ~1e-2 in absolute terms; the
+    first-order backends (OSQP, ProxQP) stop on absolute tolerances and fail on that. In units of the
+    thrust limits every entry is of order one.
+    """
+    from scipy import sparse
+
+    d = np.asarray(d, dtype=float)
+
+    def right(M):
+        if M is None:
+            return None
+        return (M @ sparse.diags(d)).tocsc() if sparse.issparse(M) else M * d[None, :]
+
+    if sparse.issparse(problem.P):
+        Dm = sparse.diags(d)
+        P = (Dm @ problem.P @ Dm).tocsc()
+    else:
+        P = problem.P * d[:, None] * d[None, :]
+    lb = None if problem.lb is None else problem.lb / d
+    ub = None if problem.ub is None else problem.ub / d
+    return QPProblem(P, problem.q * d, right(problem.G), problem.h, lb, ub, right(problem.A), problem.b)
 
 
 @dataclass
@@ -66,27 +97,38 @@ def check_backend(name: str) -> str:
     return name
 
 
+#: Backends that take only sparse matrices, and those that take only dense ones; the others (proxqp,
+#: piqp) get the problem as it is built: dense when condensed, sparse in the sparse formulation.
 _SPARSE = {"osqp", "clarabel", "highs"}
+_DENSE = {"daqp", "quadprog"}
 
 
 def solve(problem: QPProblem, backend: str) -> QPSolution:
     """Solve with ``backend``; raises :class:`QPError` on any failure."""
     import qpsolvers
+    from scipy import sparse
 
     t0 = time.perf_counter()
-    P, G = problem.P, problem.G
+    P, G, A = problem.P, problem.G, problem.A
     if backend in _SPARSE:
-        from scipy import sparse
-
-        P = sparse.csc_matrix(P)
-        G = sparse.csc_matrix(G) if G is not None else None
-    kwargs = {}
+        P, G, A = (sparse.csc_matrix(M) if M is not None and not sparse.issparse(M) else M for M in (P, G, A))
+    elif backend in _DENSE:
+        P, G, A = (M.toarray() if M is not None and sparse.issparse(M) else M for M in (P, G, A))
+    elif sparse.issparse(P):  # flexible backends: all sparse or all dense
+        P, G, A = (sparse.csc_matrix(M) if M is not None else None for M in (P, G, A))
+    kwargs: dict = {}
     if backend == "osqp":
-        kwargs = {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 20000, "polish": True}
+        kwargs = {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 20000, "polish": False, "verbose": False}
+    elif backend == "proxqp":
+        kwargs = {"eps_abs": 1e-7, "eps_rel": 0.0}
+    elif backend == "highs":
+        # HiGHS's QP solver was seen to run for minutes on one of these problems: bound it.
+        kwargs = {"time_limit": HIGHS_TIME_LIMIT_S, "output_flag": False}
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            x = qpsolvers.solve_qp(P, problem.q, G, problem.h, lb=problem.lb, ub=problem.ub, solver=backend, **kwargs)
+            x = qpsolvers.solve_qp(P, problem.q, G, problem.h, A, problem.b, lb=problem.lb, ub=problem.ub,
+                                   solver=backend, **kwargs)
     except Exception as exc:  # noqa: BLE001 - any backend failure (even a Rust panic) becomes a QPError
         raise QPError(f"raised {type(exc).__name__}: {exc}", problem, backend) from exc
     if x is None:
@@ -94,4 +136,25 @@ def solve(problem: QPProblem, backend: str) -> QPSolution:
     x = np.asarray(x, dtype=float)
     if x.shape != (problem.n,) or not np.all(np.isfinite(x)):
         raise QPError("returned a non-finite or malformed solution", problem, backend)
+    excess = constraint_excess(problem, x)
+    if excess > FEASIBILITY_TOL:
+        raise QPError(f"returned a point that violates the constraints by {excess:.2e}", problem, backend)
     return QPSolution(x, backend, time.perf_counter() - t0)
+
+
+#: A backend's answer is refused when it leaves a constraint by more than this (in the problem's units).
+FEASIBILITY_TOL = 1e-5
+
+
+def constraint_excess(problem: QPProblem, x: np.ndarray) -> float:
+    """The largest violation of any constraint at ``x`` (0 when feasible)."""
+    worst = 0.0
+    if problem.G is not None and problem.h is not None:
+        worst = max(worst, float(np.max(problem.G @ x - problem.h, initial=0.0)))
+    if problem.A is not None and problem.b is not None:
+        worst = max(worst, float(np.max(np.abs(problem.A @ x - problem.b), initial=0.0)))
+    if problem.lb is not None:
+        worst = max(worst, float(np.max(problem.lb - x, initial=0.0)))
+    if problem.ub is not None:
+        worst = max(worst, float(np.max(x - problem.ub, initial=0.0)))
+    return worst
