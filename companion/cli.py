@@ -43,6 +43,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         res = bench_model.run(models_dir=args.models_dir)
         print(json.dumps(res, indent=1) if args.json else bench_model.format_table(res))
         return 0
+    if args.what == "startup":
+        from companion.bench import startup
+
+        res = startup.run(model=args.models.split(",")[0] if args.models != "nn1,nn2" else "nn2")
+        print(json.dumps(res, indent=1))
+        return 0
     if args.what == "mpc":
         from companion.bench import mpc as bench_mpc
 
@@ -201,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("bench", help="benchmarks that print figures")
-    p.add_argument("what", choices=["model", "mpc"])
+    p.add_argument("what", choices=["model", "mpc", "startup"])
     p.add_argument("--json", action="store_true")
     p.add_argument("--quick", action="store_true", help="mpc: a small set (N 10 and 40, 30 s of Phase 3)")
     p.add_argument("--models", default="nn1,nn2", help="mpc: models")

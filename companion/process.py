@@ -102,11 +102,19 @@ def run_companion(
         link={"rx_messages": comp.ep.stats.rx_messages, "rx_bad": comp.ep.stats.rx_bad,
               "tx_messages": comp.ep.stats.tx_messages},
         events=[e["text"] for e in comp.events],
+        torch_imported="torch" in sys.modules,
+        max_rss_mb=_max_rss_mb(),
     )
     if summary_path:
         Path(summary_path).parent.mkdir(parents=True, exist_ok=True)
         Path(summary_path).write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def _max_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
 
 
 class _LogWriter:

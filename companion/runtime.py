@@ -204,6 +204,7 @@ class Companion:
         self._acks: dict[int, int] = {}
         self._ack_cv = threading.Condition(self._lock)
         self.vehicle_heartbeat: float | None = None
+        self.vehicle_seen: float | None = None
         self.vehicle_armed = False
         self.vehicle_mode: int | None = None
         self._failed_reported: frozenset[int] = frozenset()
@@ -245,6 +246,7 @@ class Companion:
         kind = msg.get_type()
         if (msg.get_srcSystem(), msg.get_srcComponent()) != self.vehicle:
             return  # state and status only from the vehicle (other traffic: the ground-station issue)
+        self.vehicle_seen = rx.rx_time  # any message: no need to wait for the next 1 Hz heartbeat
         if kind == "HEARTBEAT":
             self.vehicle_heartbeat = rx.rx_time
             self.vehicle_armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -320,9 +322,9 @@ class Companion:
     def wait_for_vehicle(self, timeout_s: float) -> bool:
         end = time.monotonic() + timeout_s
         while time.monotonic() < end and not self._stop.is_set():
-            if self.vehicle_heartbeat is not None:
+            if self.vehicle_seen is not None:
                 return True
-            time.sleep(0.02)
+            time.sleep(0.005)
         return False
 
     def request_streams(self) -> None:
@@ -490,7 +492,7 @@ class Companion:
     def _shutdown(self) -> None:
         try:
             self._send(np.zeros(4))
-            if self.vehicle_heartbeat is not None and (self.finished or self._stop.is_set()):
+            if self.vehicle_seen is not None and (self.finished or self._stop.is_set()):
                 self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, retries=1)
         finally:
             self._stop.set()

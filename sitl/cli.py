@@ -64,6 +64,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                       "scenario": scenario.name, "speedup": args.speedup}), flush=True)
     vehicle.run(until_s=args.until)
     print(json.dumps({"event": "stopped", "sim_time_s": vehicle.t, "commands": vehicle.commands,
+                      "first_command_wall": vehicle.first_command_wall,
                       "rx_bad": vehicle.ep.stats.rx_bad, "ignored": vehicle.rx_ignored}), flush=True)
     return 0
 

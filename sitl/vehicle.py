@@ -131,6 +131,7 @@ class SitlVehicle:
         self._esc_counter = 0
         self._last_flags: list[int] | None = None
         self.rx_ignored = 0
+        self.first_command_wall: float | None = None
         self.outage_until_us = -1
         self.param_faults: dict[int, ThrusterFault | None] = {}
         self._applied = np.zeros(4)
@@ -375,6 +376,8 @@ class SitlVehicle:
     def _take_demand(self, demand: np.ndarray) -> None:
         """A thrust command (any transport): applied when armed; in lockstep it also advances the clock."""
         self.commands += 1
+        if self.first_command_wall is None:
+            self.first_command_wall = time.time()
         self._answered = True
         if self.armed:
             new = np.where(np.isfinite(demand), demand, self.demand)

@@ -77,3 +77,15 @@ def test_rk4_h1_unstable_where_yaw_damping_is_steep(dyn):
     bad = RK4DTModel(dyn, 1.0, 1.0).step(x, np.zeros(4))
     ref = integrate_accurate(dyn, x, np.zeros(4), 1.0)
     assert abs(bad[7] - ref[7]) > 1.0
+
+
+def test_step_and_input_jacobian_agree_with_step_and_linearize(params):
+    from tests.conftest import random_network, random_states
+
+    rng = np.random.default_rng(11)
+    net = random_network(rng)
+    x, tau = random_states(rng, 5, params)
+    for xi, ui in zip(x, tau):
+        nxt, B = net.step_and_input_jacobian(xi, ui)
+        assert np.allclose(nxt, net.step(xi, ui), atol=1e-12)
+        assert np.allclose(B, net.linearize(xi[None], ui[None])[1][0], atol=1e-12)

@@ -94,12 +94,11 @@ class Autopilot:
                               self.observer.d_hat.copy(), 1e3 * (time.perf_counter() - t0), None, events, True)
         d_hat = self.observer.update(x)
         N, T = self.settings.horizon, self.model.T
-        x_ref = runner.horizon(t, N, T, float(x[3]))
+        x_ref, accel, ref_now = runner.references(t, N, T, float(x[3]))
         # Feed-forward u_d: the thrust that makes the model follow the reference, less the disturbance.
-        u_ref = self.dynamics.inverse(x_ref, runner.horizon_accel(t, N, T, float(x[3]))) - d_hat
+        u_ref = self.dynamics.inverse(x_ref, accel) - d_hat
         deadline = None if budget_s is None else t0 + budget_s
         result = self.mpc.solve(x, x_ref, d_hat, runner.kind, u_ref, self.observer.offset, deadline)
         self.observer.applied(x, result.tau)
-        ref_now = runner.reference_now(t, float(x[3]))
         return TickOutput(result.tau, ref_now, runner.index, runner.spec.name, runner.kind, d_hat,
                           1e3 * (time.perf_counter() - t0), result, events)

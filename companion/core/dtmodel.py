@@ -117,6 +117,13 @@ class NeuralDTModel:
             X[k + 1] = X[k] @ a_t + np.tanh(chi @ w_chi_t + zu[k]) @ w_o_t + self.c
         return X
 
+    def step_and_input_jacobian(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """x(k+1) and B = d x(k+1) / d u at one point (the observer needs only these)."""
+        x = np.asarray(x, dtype=float)
+        phi = np.tanh(self._pre(x, np.asarray(u, dtype=float)))
+        B = (self.W_o * (1.0 - phi * phi)) @ self.W_u
+        return self.A_bar @ x + self.W_o @ phi + self.c, B
+
     def linearize(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         X = np.asarray(X, dtype=float)
         U = np.asarray(U, dtype=float)

@@ -53,17 +53,20 @@ class InputDisturbanceObserver:
         """Take the new measurement ``x`` (8,) and return d_hat for this tick (o_hat in ``offset``)."""
         if self._prev is not None:
             x_prev, u_prev = self._prev
-            pred = self.model.step(x_prev, u_prev)
+            if hasattr(self.model, "step_and_input_jacobian"):
+                pred, B = self.model.step_and_input_jacobian(x_prev, u_prev)
+            else:
+                pred = self.model.step(x_prev, u_prev)
+                B = self.model.linearize(x_prev[None, :], u_prev[None, :])[1][0]
             err = np.asarray(x, dtype=float) - pred
             err[:3] -= self.offset
-            _, B, _ = self.model.linearize(x_prev[None, :], u_prev[None, :])
             try:
-                dd = np.linalg.solve(B[0][4:8], err[4:8])
+                dd = np.linalg.solve(B[4:8], err[4:8])
             except np.linalg.LinAlgError:
-                dd = np.linalg.lstsq(B[0][4:8], err[4:8], rcond=None)[0]
+                dd = np.linalg.lstsq(B[4:8], err[4:8], rcond=None)[0]
             if np.all(np.isfinite(dd)):
                 self.d_hat = np.clip(self.d_hat + self.gain * dd, -self.bound, self.bound)
-                resid = err[:3] - B[0][:3] @ dd
+                resid = err[:3] - B[:3] @ dd
                 self.offset = np.clip(self.offset + self.gain * resid, -self.offset_bound, self.offset_bound)
         return self.d_hat.copy()
 

@@ -129,6 +129,24 @@ class MissionRunner:
         tau = self.local_time(t) + T * np.arange(1, N + 1)
         return self.reference.states(tau, psi_branch)
 
+    def references(self, t: float, N: int, T: float, psi_branch: float,
+                   h: float = 1e-2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Everything a tick needs from the reference, from one evaluation of the phase's expressions.
+
+        Returns the horizon states (N, 8) at t + T, ..., t + N T, their body-frame accelerations
+        (N, 4) by central differences of step ``h``, and the reference now (8,). The times are
+        evaluated in increasing order, so the heading is continuous from now along the horizon.
+        """
+        assert self.reference is not None
+        now = self.local_time(t)
+        tau = now + T * np.arange(1, N + 1)
+        lo = np.maximum(tau - h, 0.0)
+        pts = np.concatenate([[now], np.stack([lo, tau, tau + h], axis=1).ravel()])
+        S = self.reference.states(pts, psi_branch)
+        trip = S[1:].reshape(N, 3, 8)
+        accel = (trip[:, 2, 4:8] - trip[:, 0, 4:8]) / (tau + h - lo)[:, None]
+        return trip[:, 1].copy(), accel, S[0].copy()
+
     def horizon_accel(self, t: float, N: int, T: float, psi_branch: float, h: float = 1e-2) -> np.ndarray:
         """Body-frame reference accelerations (N, 4) at the horizon times (central differences)."""
         assert self.reference is not None

@@ -103,6 +103,37 @@ _SPARSE = {"osqp", "clarabel", "highs"}
 _DENSE = {"daqp", "quadprog"}
 
 
+def _daqp_direct(problem: QPProblem) -> np.ndarray | None:
+    """DAQP called without qpsolvers' generic layer (what its adapter does, for dense problems).
+
+    The generic layer costs about as much as DAQP's own solve on these 40-variable problems.
+    """
+    import daqp
+
+    n = problem.n
+    rows = [problem.G] if problem.G is not None else []
+    upper = [problem.h] if problem.G is not None else []
+    if problem.A is not None:
+        rows.append(problem.A)
+        upper.append(problem.b)
+    C = np.vstack(rows) if rows else np.zeros((0, n))
+    ms = n if (problem.lb is not None or problem.ub is not None) else 0
+    bupper = np.empty(ms + C.shape[0])
+    blower = np.full(ms + C.shape[0], -1e30)
+    if ms:
+        bupper[:ms] = problem.ub if problem.ub is not None else 1e30
+        if problem.lb is not None:
+            blower[:ms] = problem.lb
+    if upper:
+        bupper[ms:] = np.concatenate(upper)
+    sense = np.zeros(len(bupper), dtype=np.intc)
+    if problem.A is not None:
+        sense[len(bupper) - problem.A.shape[0]:] = 5  # equality rows
+    x, _obj, exitflag, _info = daqp.solve(np.ascontiguousarray(problem.P), problem.q, np.ascontiguousarray(C),
+                                          bupper, blower, sense)
+    return np.asarray(x) if exitflag > 0 else None
+
+
 def solve(problem: QPProblem, backend: str) -> QPSolution:
     """Solve with ``backend``; raises :class:`QPError` on any failure."""
     import qpsolvers
@@ -127,8 +158,11 @@ def solve(problem: QPProblem, backend: str) -> QPSolution:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            x = qpsolvers.solve_qp(P, problem.q, G, problem.h, A, problem.b, lb=problem.lb, ub=problem.ub,
-                                   solver=backend, **kwargs)
+            if backend == "daqp":
+                x = _daqp_direct(QPProblem(P, problem.q, G, problem.h, problem.lb, problem.ub, A, problem.b))
+            else:
+                x = qpsolvers.solve_qp(P, problem.q, G, problem.h, A, problem.b, lb=problem.lb, ub=problem.ub,
+                                       solver=backend, **kwargs)
     except Exception as exc:  # noqa: BLE001 - any backend failure (even a Rust panic) becomes a QPError
         raise QPError(f"raised {type(exc).__name__}: {exc}", problem, backend) from exc
     if x is None:
