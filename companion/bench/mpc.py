@@ -43,6 +43,10 @@ def _stats(values: list[float]) -> dict[str, float]:
 
 
 SPARSE_CAPABLE = ("piqp", "osqp", "clarabel", "proxqp", "highs")
+DENSE_SOLVERS = ("daqp", "quadprog")
+#: Beyond this N the condensed (dense) QP goes to the dense solvers only: the sparse solvers on a dense
+#: N^2 problem took 0.35 s per tick at N = 80 (clarabel, NN-1) and would take hours over the matrix.
+CONDENSED_SPARSE_SOLVER_MAX_N = 40
 #: The peers' models: the same SQP on RK4 (substeps of 0.25 s: RK4 at h = 1 s is unstable here).
 RK4_MODEL = {"nn1": "rk4-T1-h0.25", "nn2": "rk4-T0.25-h0.25"}
 
@@ -123,7 +127,8 @@ def run(models=("nn1", "nn2"), horizons=HORIZONS, backends=None, phase3_s: float
         peer_horizons=(10,), progress=None, phase1_s: float | None = None) -> dict[str, Any]:
     backends = tuple(backends or available_backends())
     mission = bench_mission(phase3_s, phase1_s)
-    runs = []
+    runs: list[dict[str, Any]] = []
+    skipped: list[dict[str, Any]] = []
 
     def note(entry: dict[str, Any]) -> None:
         if progress:
@@ -135,6 +140,12 @@ def run(models=("nn1", "nn2"), horizons=HORIZONS, backends=None, phase3_s: float
             for formulation in formulations:
                 for backend in backends:
                     if formulation == "sparse" and backend not in SPARSE_CAPABLE:
+                        continue
+                    if (formulation == "condensed" and backend not in DENSE_SOLVERS
+                            and N > CONDENSED_SPARSE_SOLVER_MAX_N):
+                        skipped.append({"model": model, "N": N, "backend": backend, "formulation": formulation,
+                                        "why": f"condensed QP on a sparse solver beyond N = "
+                                               f"{CONDENSED_SPARSE_SOLVER_MAX_N}"})
                         continue
                     if progress:
                         progress(f"{model} N={N} {formulation} {backend}")
@@ -173,6 +184,7 @@ def run(models=("nn1", "nn2"), horizons=HORIZONS, backends=None, phase3_s: float
         "scenario": scenario,
         "mission": {"phases": ["descent", "transit", f"inspection (first {phase3_s:g} s)"]},
         "runs": runs,
+        "skipped": skipped,
         "peers": peer_runs,
         "ratio_vs": ratio,
         "fastest": {k: {"backend": v["backend"], "formulation": v["formulation"],

@@ -375,9 +375,7 @@ def build_condensed_qp(gamma, vel_rows, err, q_flat, r, du_ref, xv, allowed, res
     else:
         P = gamma.T @ (q_flat[:, None] * gamma) + r * np.eye(n_u)
         q = gamma.T @ (q_flat * err) + r * du_ref
-    G = np.vstack([V, -V])
-    h = np.concatenate([allowed - xv, allowed + xv])
-    return QPProblem(P=P, q=q, G=G, h=h)
+    return QPProblem(P=P, q=q, G=V, h=allowed - xv, hl=-allowed - xv)
 
 
 def build_sparse_qp(A, B, err, q_flat, r, du_ref, xv, allowed, restore_mask, gap) -> QPProblem:
@@ -419,10 +417,10 @@ def build_sparse_qp(A, B, err, q_flat, r, du_ref, xv, allowed, restore_mask, gap
 def with_input_bounds(base: QPProblem, lb_u: np.ndarray, ub_u: np.ndarray) -> QPProblem:
     """``base`` with the bounds on dU (the first variables) set; bounds on other variables kept."""
     if base.lb is None:
-        return QPProblem(base.P, base.q, base.G, base.h, lb_u, ub_u, base.A, base.b)
+        return QPProblem(base.P, base.q, base.G, base.h, lb_u, ub_u, base.A, base.b, base.hl)
     k = len(lb_u)
     return QPProblem(base.P, base.q, base.G, base.h, np.concatenate([lb_u, base.lb[k:]]),
-                     np.concatenate([ub_u, base.ub[k:]]), base.A, base.b)
+                     np.concatenate([ub_u, base.ub[k:]]), base.A, base.b, base.hl)
 
 
 def condense(A: np.ndarray, B: np.ndarray) -> np.ndarray:

@@ -33,10 +33,22 @@ class QPProblem:
     ub: np.ndarray | None = None
     A: np.ndarray | None = None
     b: np.ndarray | None = None
+    #: Lower bounds of the G rows (``hl <= G x <= h``), or None for ``G x <= h`` alone. DAQP takes the
+    #: two-sided rows as they are; the other backends get them stacked as [G; -G] x <= [h; -hl].
+    hl: np.ndarray | None = None
 
     @property
     def n(self) -> int:
         return int(self.q.shape[0])
+
+    def one_sided(self) -> QPProblem:
+        """The same problem with two-sided G rows stacked into G x <= h form."""
+        if self.hl is None or self.G is None:
+            return self
+        from scipy import sparse
+
+        G = sparse.vstack([self.G, -self.G]).tocsc() if sparse.issparse(self.G) else np.vstack([self.G, -self.G])
+        return QPProblem(self.P, self.q, G, np.concatenate([self.h, -self.hl]), self.lb, self.ub, self.A, self.b)
 
 
 def scale_variables(problem: QPProblem, d: np.ndarray) -> QPProblem:
@@ -62,7 +74,8 @@ def scale_variables(problem: QPProblem, d: np.ndarray) -> QPProblem:
         P = problem.P * d[:, None] * d[None, :]
     lb = None if problem.lb is None else problem.lb / d
     ub = None if problem.ub is None else problem.ub / d
-    return QPProblem(P, problem.q * d, right(problem.G), problem.h, lb, ub, right(problem.A), problem.b)
+    return QPProblem(P, problem.q * d, right(problem.G), problem.h, lb, ub, right(problem.A), problem.b,
+                     problem.hl)
 
 
 @dataclass
@@ -120,6 +133,8 @@ def _daqp_direct(problem: QPProblem) -> np.ndarray | None:
     ms = n if (problem.lb is not None or problem.ub is not None) else 0
     bupper = np.empty(ms + C.shape[0])
     blower = np.full(ms + C.shape[0], -1e30)
+    if problem.hl is not None and problem.G is not None:
+        blower[ms: ms + problem.G.shape[0]] = problem.hl
     if ms:
         bupper[:ms] = problem.ub if problem.ub is not None else 1e30
         if problem.lb is not None:
@@ -140,6 +155,13 @@ def solve(problem: QPProblem, backend: str) -> QPSolution:
     from scipy import sparse
 
     t0 = time.perf_counter()
+    if backend == "daqp" and not sparse.issparse(problem.P):  # the fast path: no generic layer
+        try:
+            x = _daqp_direct(problem)
+        except Exception as exc:  # noqa: BLE001
+            raise QPError(f"raised {type(exc).__name__}: {exc}", problem, backend) from exc
+        return _checked(problem, x, backend, t0)
+    original, problem = problem, problem.one_sided()
     P, G, A = problem.P, problem.G, problem.A
     if backend in _SPARSE:
         P, G, A = (sparse.csc_matrix(M) if M is not None and not sparse.issparse(M) else M for M in (P, G, A))
@@ -164,7 +186,11 @@ def solve(problem: QPProblem, backend: str) -> QPSolution:
                 x = qpsolvers.solve_qp(P, problem.q, G, problem.h, A, problem.b, lb=problem.lb, ub=problem.ub,
                                        solver=backend, **kwargs)
     except Exception as exc:  # noqa: BLE001 - any backend failure (even a Rust panic) becomes a QPError
-        raise QPError(f"raised {type(exc).__name__}: {exc}", problem, backend) from exc
+        raise QPError(f"raised {type(exc).__name__}: {exc}", original, backend) from exc
+    return _checked(original, x, backend, t0)
+
+
+def _checked(problem: QPProblem, x, backend: str, t0: float) -> QPSolution:
     if x is None:
         raise QPError("no solution (infeasible or not converged)", problem, backend)
     x = np.asarray(x, dtype=float)
@@ -184,7 +210,10 @@ def constraint_excess(problem: QPProblem, x: np.ndarray) -> float:
     """The largest violation of any constraint at ``x`` (0 when feasible)."""
     worst = 0.0
     if problem.G is not None and problem.h is not None:
-        worst = max(worst, float(np.max(problem.G @ x - problem.h, initial=0.0)))
+        gx = problem.G @ x
+        worst = max(worst, float(np.max(gx - problem.h, initial=0.0)))
+        if problem.hl is not None:
+            worst = max(worst, float(np.max(problem.hl - gx, initial=0.0)))
     if problem.A is not None and problem.b is not None:
         worst = max(worst, float(np.max(np.abs(problem.A @ x - problem.b), initial=0.0)))
     if problem.lb is not None:
