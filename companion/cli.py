@@ -90,6 +90,9 @@ def _print_summary(s: dict) -> None:
         print(f"  {p['name']:<11} {p['kind']:<10} {p['duration_s']:7.1f} s  max |e| (x, y, z) [cm]: {txt}"
               + (f"   max 3D {100 * p['max_3d_err_m']:.2f} cm" if p["max_3d_err_m"] is not None else ""))
     v, tk, it = s["violations"], s["tick_ms"], s["sqp_iterations"]
+    if not it:
+        print("  no control ticks were run")
+        return
     print(f"  violations: input {v['input']}, velocity {v['velocity']} "
           f"(max excess {100 * v['max_velocity_excess']:.2f} %)")
     print(f"  tick [ms]: median {tk['median']:.2f}  p95 {tk['p95']:.2f}  p99 {tk['p99']:.2f}  max {tk['max']:.2f};"

@@ -360,7 +360,9 @@ class Companion:
         self.start()
         try:
             if not self.wait_for_vehicle(vehicle_timeout_s):
-                self._note(f"no heartbeat from the vehicle at {self.cfg.vehicle_address} in {vehicle_timeout_s} s")
+                host, port = self.cfg.vehicle_address
+                self._note(f"no message from the vehicle at {host}:{port} within {vehicle_timeout_s:g} s "
+                           f"(is it running? is --vehicle right?)")
                 return False
             self.request_streams()
             if not start:

@@ -343,3 +343,26 @@ def test_bad_state_goes_neutral_and_recovers(tmp_path):
         th.join(timeout=10)
         vehicle.close()
     assert comp.counters.bad_states >= 1 and comp.counters.backwards >= 1
+
+
+def test_no_vehicle_is_a_clear_failure(capsys):
+    import socket as _socket
+
+    from companion.config import load_controller, load_mission, load_vehicle
+    from companion.core.autopilot import Autopilot
+    from companion.runtime import Companion, CompanionConfig
+    from companion.sim import load_dt_model
+
+    s = _socket.socket(_socket.AF_INET, _socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))  # a port where nothing answers
+    params = load_vehicle()
+    ctrl = load_controller("nn1")
+    ap = Autopilot(load_dt_model("nn1", params), params, ctrl.nmpc, load_mission("paper"), ctrl.observer_gain,
+                   ctrl.observer_bound)
+    comp = Companion(CompanionConfig(vehicle_address=s.getsockname()), ap, params.full_scale_array)
+    try:
+        assert comp.run(start=True, vehicle_timeout_s=0.5) is False
+    finally:
+        s.close()
+    assert "no message from the vehicle" in capsys.readouterr().err
+    assert comp.counters.ticks == 0

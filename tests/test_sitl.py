@@ -47,7 +47,8 @@ def test_message_interval_and_state_fields():
             assert ack.result == mav.MAV_RESULT_ACCEPTED
             first = c.wait("ODOMETRY")
             assert c.wait("ODOMETRY", 3.0, lambda m: m.time_usec >= first.time_usec + 5 * 50_000) is not None
-            times = sorted({m.time_usec for m in c.inbox if m.get_type() == "ODOMETRY" and m.time_usec >= first.time_usec})
+            times = sorted({m.time_usec for m in c.inbox
+                            if m.get_type() == "ODOMETRY" and m.time_usec >= first.time_usec})
             assert set(np.diff(times)) == {50_000}  # on the vehicle's clock, at the interval asked
             assert (first.frame_id, first.child_frame_id) == (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_FRD)
             assert first.x == pytest.approx(1.0) and first.z == pytest.approx(3.0, abs=1e-3)
