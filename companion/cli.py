@@ -162,7 +162,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         transport=args.transport, lockstep=args.lockstep, start=args.start, log_path=args.log,
         summary_path=args.summary, can_interface=args.can_interface, can_channel=args.can_channel,
         state_source=args.state_source, max_wall_s=args.max_wall, quiet=args.quiet,
-        dither=False if args.no_dither else None,
+        dither=False if args.no_dither else None, tlog_path=args.tlog,
     )
     if args.json:
         print(json.dumps(summary, indent=1))
@@ -259,6 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-dither", action="store_true", help="plain rounding of PWM / MANUAL_CONTROL commands")
     p.add_argument("--log", help="CSV, one row per tick (written as it goes)")
     p.add_argument("--summary", help="write the run's summary (JSON) here at the end")
+    p.add_argument("--tlog", help="record the MAVLink traffic, both directions, to this .tlog")
     p.add_argument("--max-wall", type=float, help="stop after this many seconds of wall clock")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress lines")

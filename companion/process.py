@@ -40,6 +40,7 @@ def run_companion(
     max_wall_s: float | None = None,
     quiet: bool = False,
     dither: bool | None = None,
+    tlog_path: str | None = None,
 ) -> dict[str, Any]:
     """Fly ``mission`` with ``model`` against the vehicle; returns the run's summary."""
     from dataclasses import replace
@@ -76,7 +77,7 @@ def run_companion(
         if not quiet:
             print(f"companion: t = {t:7.1f} s  {phase}", file=sys.stderr, flush=True)
 
-    comp = Companion(cfg, ap, params.full_scale_array, log=log, progress=progress)
+    comp = Companion(cfg, ap, params.full_scale_array, log=log, progress=progress, tlog_path=tlog_path)
 
     def on_signal(signum, _frame) -> None:
         comp.stop()
@@ -243,7 +244,8 @@ def run_demo(model: str = "nn1", scenario: str = "disturbed", mission: str = "pa
                                          "--log", str(sitl_log)])
         cmd = _python() + ["companion.cli", "run", "--vehicle", f"{host}:{port}", "--model", model,
                            "--mission", mission, "--start", "--transport", transport,
-                           "--log", str(comp_log), "--summary", str(comp_summary)]
+                           "--log", str(comp_log), "--summary", str(comp_summary),
+                           "--tlog", str(out / f"{tag}.tlog")]
         if speedup is None:
             cmd.append("--lockstep")
         if quiet:

@@ -179,7 +179,7 @@ class Companion:
     """
 
     def __init__(self, cfg: CompanionConfig, autopilot: Autopilot, full_scale: np.ndarray,
-                 log=None, progress=None) -> None:
+                 log=None, progress=None, tlog_path=None) -> None:
         self.cfg = cfg
         self.ap = autopilot
         self.T = autopilot.model.T
@@ -188,6 +188,9 @@ class Companion:
             raise ConfigError("companion.toml", "mavlink.state_rate_hz",
                               f"T = {self.T} s must be a whole number of samples at {cfg.state_rate_hz} Hz")
         self.ep = Endpoint(cfg.bind, [cfg.vehicle_address], cfg.system_id, cfg.component_id, learn_peers=False)
+        if tlog_path is not None:
+            self.ep.tlog = mavlink.TlogWriter(tlog_path)
+        self._t0 = time.monotonic()
         self.vehicle = (cfg.vehicle_system_id, cfg.vehicle_component_id)
         self.output: Output = make_output(cfg.transport, self.ep, self.vehicle, full_scale, cfg.can, cfg.dither)
         self.assembler = StateAssembler(cfg.state_source)
@@ -454,6 +457,21 @@ class Companion:
             self._send(command)
             last_sent = time.monotonic()
 
+    def _telemetry(self, sample: StateSample, out) -> None:
+        """STATUSTEXT on phase changes; NAMED_VALUE_FLOAT err_3d [m], solve_ms, sqp_it every tick."""
+        for ev in out.events:
+            label = "hold" if ev.index < 0 else f"phase {ev.index + 1} {ev.name}"
+            text = f"{label} {ev.kind} at t={ev.t:.1f}s" + (f": {ev.reason}" if ev.reason else "")
+            self.statustext(text, mav.MAV_SEVERITY_WARNING if ev.kind == "failed" else mav.MAV_SEVERITY_INFO)
+        t_ms = int(1e3 * (time.monotonic() - self._t0)) & 0xFFFFFFFF
+        err = float(np.linalg.norm(sample.x[:3] - out.reference[:3]))
+        values = {b"solve_ms": 1e3 * (time.monotonic() - sample.rx_time),
+                  b"sqp_it": float(out.result.iterations if out.result is not None else 0)}
+        if np.isfinite(err):
+            values[b"err_3d"] = err
+        for name, value in values.items():
+            self.ep.send(self.ep.encoder.named_value_float_encode(t_ms, name, float(value)))
+
     def _fallback(self) -> np.ndarray:
         """The shifted previous plan: its next input at each tick without a fresh solve."""
         self.counters.fallbacks += 1
@@ -485,6 +503,7 @@ class Companion:
             return tau, None
         if out.result is not None:
             self._last_plan, self._plan_age = out.result.plan, 0
+        self._telemetry(sample, out)
         if self.log is not None and not out.finished:
             self.log(sample, out, self.output.applied(out.tau), 1e3 * (time.monotonic() - sample.rx_time))
         if self.progress is not None and self.counters.ticks % max(1, int(50 / self.T)) == 0:
@@ -503,3 +522,5 @@ class Companion:
             self._worker.shutdown(wait=False, cancel_futures=True)
             self.output.close()
             self.ep.close()
+            if self.ep.tlog is not None:
+                self.ep.tlog.close()

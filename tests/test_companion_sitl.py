@@ -366,3 +366,30 @@ def test_no_vehicle_is_a_clear_failure(capsys):
         s.close()
     assert "no message from the vehicle" in capsys.readouterr().err
     assert comp.counters.ticks == 0
+
+
+def test_tlog_records_both_directions_and_reads_back(tmp_path):
+    """The .tlog holds what the companion sent and received; pymavlink's reader and mavlogdump take it."""
+    mission = mission_file(tmp_path, hold=2.0, duration=22.0)
+    tlog = tmp_path / "run.tlog"
+    _fly_lockstep(tmp_path, mission, "--tlog", str(tlog))
+    from pymavlink import mavutil  # the reader a user would use (tests only; the project uses its adapter)
+
+    log = mavutil.mavlink_connection(str(tlog), dialect="ardupilotmega")
+    seen: dict[tuple[str, int], int] = {}
+    names, texts = set(), []
+    while (m := log.recv_match()) is not None:
+        key = (m.get_type(), m.get_srcComponent())
+        seen[key] = seen.get(key, 0) + 1
+        if m.get_type() == "NAMED_VALUE_FLOAT":
+            names.add(m.name)
+        if m.get_type() == "STATUSTEXT" and m.get_srcComponent() == 191:
+            texts.append(m.text)
+    assert seen[("ODOMETRY", 1)] > 150  # received from the vehicle (24 s at 8 Hz)
+    assert seen[("RC_CHANNELS_OVERRIDE", 191)] > 150  # and what it sent
+    assert seen[("HEARTBEAT", 191)] >= 1 and seen[("HEARTBEAT", 1)] >= 1  # sent and received
+    assert {"err_3d", "solve_ms", "sqp_it"} <= names
+    assert any("phase 1 descent started" in t for t in texts) and any("completed" in t for t in texts)
+    dump = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavlogdump", "--types", "NAMED_VALUE_FLOAT",
+                           str(tlog)], capture_output=True, text=True, timeout=60)
+    assert dump.returncode == 0 and "err_3d" in dump.stdout

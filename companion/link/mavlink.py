@@ -64,6 +64,41 @@ def parse_address(text: str, default_host: str = "127.0.0.1") -> Address:
     return (host or default_host, p)
 
 
+class TlogWriter:
+    """A MAVLink telemetry log (.tlog): each packet preceded by its 8-byte big-endian time in µs since
+    the epoch, as MAVProxy writes it, so pymavlink's ``mavlogdump.py`` and MAVExplorer read it.
+    Both directions go in; writes are serialised, and the file is flushed every second."""
+
+    def __init__(self, path) -> None:
+        import struct
+        from pathlib import Path
+
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self._fh = open(path, "wb")  # noqa: SIM115 - closed in close()
+        self._lock = threading.Lock()
+        self._pack = struct.Struct(">Q").pack
+        self._last_flush = time.monotonic()
+        self.packets = 0
+
+    def write(self, buf: bytes) -> None:
+        with self._lock:
+            if self._fh is None:
+                return
+            self._fh.write(self._pack(int(time.time() * 1e6)) + bytes(buf))
+            self.packets += 1
+            now = time.monotonic()
+            if now - self._last_flush > 1.0:
+                self._fh.flush()
+                self._last_flush = now
+
+    def close(self) -> None:
+        with self._lock:
+            if self._fh is not None:
+                self._fh.close()
+                self._fh = None
+
+
 @dataclass
 class Received:
     """A parsed message, who sent it and when it arrived (monotonic wall clock [s])."""
@@ -121,6 +156,7 @@ class Endpoint:
         self._send_lock = threading.Lock()
         self.stats = LinkStats()
         self.closed = False
+        self.tlog: TlogWriter | None = None  # set to record both directions
 
     # ----- sending --------------------------------------------------------------------------------
     @property
@@ -140,6 +176,8 @@ class Endpoint:
         self.stats.tx_messages += 1
 
     def send_raw(self, buf: bytes, targets: Iterable[Address]) -> None:
+        if self.tlog is not None:
+            self.tlog.write(buf)
         for addr in targets:
             try:
                 self.sock.sendto(buf, addr)
@@ -191,7 +229,10 @@ class Endpoint:
                     continue
                 valid = True
                 self.stats.rx_messages += 1
-                out.append(Received(m, addr, now, bytes(m.get_msgbuf())))
+                raw = bytes(m.get_msgbuf())
+                if self.tlog is not None:
+                    self.tlog.write(raw)
+                out.append(Received(m, addr, now, raw))
             if valid and self.learn_peers and addr not in self.fixed_peers:
                 if addr not in self.learned and len(self.learned) >= self.max_peers:
                     self.learned.pop(next(iter(self.learned)))
