@@ -132,6 +132,7 @@ def simulate(
     log = SimLog(rows)
     summary = summarize(log, mis, params, model_name, scen.name, completed, ctrl.nmpc.qp_backend, T)
     summary["horizon"] = ctrl.nmpc.horizon
+    summary["T"] = T
     summary["encoding"] = encoding
     return summary, log
 

@@ -89,3 +89,15 @@ def test_step_and_input_jacobian_agree_with_step_and_linearize(params):
         nxt, B = net.step_and_input_jacobian(xi, ui)
         assert np.allclose(nxt, net.step(xi, ui), atol=1e-12)
         assert np.allclose(B, net.linearize(xi[None], ui[None])[1][0], atol=1e-12)
+
+
+def test_rk4_step_and_input_jacobian_agree_with_step_and_linearize(dyn, params):
+    from tests.conftest import random_states
+
+    rng = np.random.default_rng(12)
+    model = RK4DTModel(dyn, 1.0, 0.25)
+    x, tau = random_states(rng, 3, params)
+    for xi, ui in zip(x, tau):
+        nxt, B = model.step_and_input_jacobian(xi, ui)
+        assert np.allclose(nxt, model.step(xi, ui), atol=1e-12)
+        assert np.allclose(B, model.linearize(xi[None], ui[None])[1][0], atol=1e-12)

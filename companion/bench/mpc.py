@@ -67,7 +67,7 @@ def _entry(model, horizon, backend, formulation, summary, split, wall) -> dict[s
                           "phase3": phases[2]["max_abs_err_m"] if len(phases) > 2 else None},
         "violations": summary["violations"],
         "deadline_stops": summary.get("deadline_stops", 0),
-        "deadline_ms": 1e3 * DEADLINE_FRACTION * (1.0 if model.startswith("nn1") else 0.25),
+        "deadline_ms": 1e3 * DEADLINE_FRACTION * summary["T"],
         "wall_s": wall,
     }
 

@@ -41,6 +41,9 @@ class DTModel(Protocol):
     def linearize(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """A (N, 8, 8), B (N, 8, 4), h (N, 8) of eq. (13) along states X (N, 8) and inputs U (N, 4)."""
 
+    def step_and_input_jacobian(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """x(k+1) (8,) and d x(k+1) / d u (8, 4) at one point (what the disturbance observer needs)."""
+
 
 @dataclass(frozen=True)
 class NeuralDTModel:
@@ -192,6 +195,11 @@ class RK4DTModel:
             bx = sx @ bx + su
             ax = sx @ ax
         return x, ax, bx
+
+    def step_and_input_jacobian(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        return self.step(x, u), self.linearize(x[None, :], u[None, :])[1][0]
 
     def linearize(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = X.shape[0]

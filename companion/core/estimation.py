@@ -53,11 +53,7 @@ class InputDisturbanceObserver:
         """Take the new measurement ``x`` (8,) and return d_hat for this tick (o_hat in ``offset``)."""
         if self._prev is not None:
             x_prev, u_prev = self._prev
-            if hasattr(self.model, "step_and_input_jacobian"):
-                pred, B = self.model.step_and_input_jacobian(x_prev, u_prev)
-            else:
-                pred = self.model.step(x_prev, u_prev)
-                B = self.model.linearize(x_prev[None, :], u_prev[None, :])[1][0]
+            pred, B = self.model.step_and_input_jacobian(x_prev, u_prev)
             err = np.asarray(x, dtype=float) - pred
             err[:3] -= self.offset
             try:

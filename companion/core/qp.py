@@ -155,9 +155,12 @@ def solve(problem: QPProblem, backend: str) -> QPSolution:
     from scipy import sparse
 
     t0 = time.perf_counter()
-    if backend == "daqp" and not sparse.issparse(problem.P):  # the fast path: no generic layer
+    if backend == "daqp":  # the fast path: no generic layer; DAQP is dense
+        dense = QPProblem(*(M.toarray() if sparse.issparse(M) else M for M in (problem.P, problem.q, problem.G,
+                                                                               problem.h, problem.lb, problem.ub,
+                                                                               problem.A, problem.b, problem.hl)))
         try:
-            x = _daqp_direct(problem)
+            x = _daqp_direct(dense)
         except Exception as exc:  # noqa: BLE001
             raise QPError(f"raised {type(exc).__name__}: {exc}", problem, backend) from exc
         return _checked(problem, x, backend, t0)
@@ -180,11 +183,8 @@ def solve(problem: QPProblem, backend: str) -> QPSolution:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            if backend == "daqp":
-                x = _daqp_direct(QPProblem(P, problem.q, G, problem.h, problem.lb, problem.ub, A, problem.b))
-            else:
-                x = qpsolvers.solve_qp(P, problem.q, G, problem.h, A, problem.b, lb=problem.lb, ub=problem.ub,
-                                       solver=backend, **kwargs)
+            x = qpsolvers.solve_qp(P, problem.q, G, problem.h, A, problem.b, lb=problem.lb, ub=problem.ub,
+                                   solver=backend, **kwargs)
     except Exception as exc:  # noqa: BLE001 - any backend failure (even a Rust panic) becomes a QPError
         raise QPError(f"raised {type(exc).__name__}: {exc}", original, backend) from exc
     return _checked(original, x, backend, t0)
