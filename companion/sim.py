@@ -73,6 +73,7 @@ def simulate(
     on_tick=None,
     solver=None,
     deadline_fraction: float | None = None,
+    tlog=None,
 ) -> tuple[dict[str, Any], SimLog]:
     """Run the mission; returns the summary (the ``--json`` object) and the per-tick log.
 
@@ -83,6 +84,9 @@ def simulate(
     ``solver``: ``solver(model, params, settings)`` -> the MPC to use instead of NNSQP (benchmark peers).
     ``deadline_fraction``: give each tick's solve this fraction of T of wall clock (as the companion does
     in real time); None: unbounded, which keeps runs reproducible.
+    ``tlog``: a path or a ``companion.link.mavlink.TlogWriter``: each tick's ``nmpc_tick`` record
+    (docs/mavlink.md) and the phase STATUSTEXTs go into it as the companion sends them (system 1,
+    component 1, stamped on the vehicle clock from now), for ``companion report``. Same results.
     """
     from companion.link.thrust import round_trip
 
@@ -104,37 +108,60 @@ def simulate(
     rows: list[list[Any]] = []
     k = 0
     completed = False
-    while True:
-        t = k * T
-        x = plant.x.copy()
-        # The controller learns of failed thrusters as the vehicle reports them (at the tick).
-        failed = {f.axis for f in scen.faults if f.kind == "failed" and f.active(t)}
-        if failed != failed_now:
-            ap.set_failed_axes(failed)
-            failed_now = failed
-        out = ap.tick(t, x, None if deadline_fraction is None else deadline_fraction * T)
-        if on_tick is not None:
-            on_tick(out)
-        if out.finished:
-            completed = not ap.runner.failed
-            break
-        if t >= max_time_s:
-            break
-        step = plant.step(round_trip(out.tau, encoding, params.full_scale_array), T)
-        res = out.result
-        rows.append(
-            [t, out.phase, *x, *step.tau_applied, *step.disturbance, *out.reference[:4], *out.d_hat,
-             out.solve_ms, res.iterations if res else 0, res.status if res else "none"]
-        )
-        if progress and k % 50 == 0:
-            progress(t, out.phase_name)
-        k += 1
+    recorder, own_writer = _tlog_recorder(tlog)
+    try:
+        while True:
+            t = k * T
+            x = plant.x.copy()
+            # The controller learns of failed thrusters as the vehicle reports them (at the tick).
+            failed = {f.axis for f in scen.faults if f.kind == "failed" and f.active(t)}
+            if failed != failed_now:
+                ap.set_failed_axes(failed)
+                failed_now = failed
+            out = ap.tick(t, x, None if deadline_fraction is None else deadline_fraction * T)
+            if on_tick is not None:
+                on_tick(out)
+            if recorder is not None:
+                for ev in out.events:
+                    recorder.event(ev.index, ev.name, ev.kind, ev.t, ev.reason)
+            if out.finished:
+                completed = not ap.runner.failed
+                break
+            if t >= max_time_s:
+                break
+            cmd = round_trip(out.tau, encoding, params.full_scale_array)
+            step = plant.step(cmd, T)
+            res = out.result
+            rows.append(
+                [t, out.phase, *x, *step.tau_applied, *step.disturbance, *out.reference[:4], *out.d_hat,
+                 out.solve_ms, res.iterations if res else 0, res.status if res else "none"]
+            )
+            if recorder is not None:
+                recorder.tick(t, out.phase, -1, recorder.mode, x, out.reference, cmd, out.d_hat, out.solve_ms,
+                              *rows[-1][-2:])
+            if progress and k % 50 == 0:
+                progress(t, out.phase_name)
+            k += 1
+    finally:
+        if own_writer is not None:
+            own_writer.close()
     log = SimLog(rows)
     summary = summarize(log, mis, params, model_name, scen.name, completed, ctrl.nmpc.qp_backend, T)
     summary["horizon"] = ctrl.nmpc.horizon
     summary["T"] = T
     summary["encoding"] = encoding
     return summary, log
+
+
+def _tlog_recorder(tlog):
+    """(recorder, the writer to close here or None) for ``simulate(tlog=...)``; pymavlink only if asked."""
+    if tlog is None:
+        return None, None
+    from companion.link.mavlink import TlogWriter
+    from companion.link.telemetry import TlogRecorder
+
+    writer = tlog if isinstance(tlog, TlogWriter) else TlogWriter(tlog)
+    return TlogRecorder(writer, system_id=1, component_id=1), (None if writer is tlog else writer)
 
 
 def _stats(values: np.ndarray) -> dict[str, float]:
@@ -148,7 +175,17 @@ def _stats(values: np.ndarray) -> dict[str, float]:
     }
 
 
-def summarize(log: SimLog, mission: Mission, params, model: str, scenario: str, completed: bool,
+@dataclass(frozen=True)
+class PhaseTable:
+    """A run's phase names and kinds (``trajectory``/``setpoint``) without its Mission, for
+    :func:`summarize` (a run read back from a telemetry log)."""
+
+    names: tuple[str, ...]
+    kinds: tuple[str, ...]
+    hold_s: float = 0.0
+
+
+def summarize(log: SimLog, mission: Mission | PhaseTable, params, model: str, scenario: str, completed: bool,
               backend: str, T: float) -> dict[str, Any]:
     t = log.column("t")
     phase = log.column("phase").astype(int)
@@ -157,7 +194,11 @@ def summarize(log: SimLog, mission: Mission, params, model: str, scenario: str, 
     tau = np.column_stack([log.column(c) for c in ("tau_x", "tau_y", "tau_z", "tau_n")])
     vel = np.column_stack([log.column(c) for c in ("u", "v", "w", "r")])
     phases = []
-    for i, spec in enumerate(mission.phases):
+    if isinstance(mission, PhaseTable):
+        info = list(zip(mission.names, mission.kinds, strict=True))
+    else:
+        info = [(spec.name, phase_kind(spec)) for spec in mission.phases]
+    for i, (name, kind) in enumerate(info):
         sel = phase == i
         if not sel.any():
             continue
@@ -166,8 +207,8 @@ def summarize(log: SimLog, mission: Mission, params, model: str, scenario: str, 
         win[sel] = t_phase >= SETTLE_S
         err = pos[win] - ref[win]
         entry = {
-            "name": spec.name,
-            "kind": phase_kind(spec),
+            "name": name,
+            "kind": kind,
             "duration_s": float(t_phase[-1] + T),
             "max_abs_err_m": np.abs(err).max(axis=0).tolist() if len(err) else [None] * 3,
             "rms_err_m": np.sqrt((err**2).mean(axis=0)).tolist() if len(err) else [None] * 3,
