@@ -107,7 +107,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             print(f"\r  t = {t:6.0f} s  {phase:<12}", end="", file=sys.stderr, flush=True)
 
     summary, log = simulate(args.model, args.scenario, args.mission, horizon=args.horizon,
-                            qp_backend=args.qp_backend, progress=progress, encoding=args.encoding)
+                            qp_backend=args.qp_backend, progress=progress, encoding=args.encoding, tlog=args.tlog)
     if not args.json:
         print("\r" + " " * 40 + "\r", end="", file=sys.stderr)
     if args.log:
@@ -122,6 +122,16 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     else:
         _print_summary(summary)
     return 0 if summary["completed"] else 1
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    """A run's summary and figures from its .tlog (the companion's nmpc_tick records)."""
+    from companion.report import format_table, report
+
+    summary = report(args.tlog, args.out, mission=args.mission)
+    text = format_table(summary) + f"\n\nfigures in {summary['out_dir']}/"
+    print(json.dumps(summary, indent=1) if args.json else text)
+    return 0
 
 
 def _cmd_paper_runs(args: argparse.Namespace) -> int:
@@ -235,7 +245,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--log", help="write a CSV, one row per tick")
     p.add_argument("--plots", help="write the figures (PNG) into this folder")
+    p.add_argument("--tlog", help="write the tick records and phase texts to this .tlog (see `companion report`)")
     p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("report", help="summary table and figures of a run from its .tlog")
+    p.add_argument("tlog", help="a .tlog written by `companion run --tlog` or `companion simulate --tlog`")
+    p.add_argument("--out", help="folder for summary.json, summary.md and the figures (default <stem>-report/)")
+    p.add_argument("--mission", help="the run's mission (name or file), for the phase kinds (default: inferred)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=_cmd_report)
 
     p = sub.add_parser("paper-runs", help="the paper's six runs in-process, with Figures 2-7")
     p.add_argument("--models", default="nn1,nn2")
