@@ -3,6 +3,13 @@
 The runner is a small state machine driven by the control loop: :meth:`MissionRunner.update` checks
 completion of the current phase at each tick and starts the next one (its clock starts then);
 :meth:`MissionRunner.horizon` gives the reference over the MPC horizon.
+
+Phases: :class:`TrajectorySpec` (analytic, completes at its duration), :class:`SetpointSpec` (virtual
+reference to a target; completes ``hold_s`` after reaching it), :class:`PathSpec` (a path through
+mission items, built at phase begin; "setpoint" kind once its reference has ended, completes ``hold_s``
+after the vehicle is within tolerance of the end) and :class:`StreamSpec` (live setpoints, never
+completes). Phases built from MAVLink mission items (companion.core.plan) report the items they reach
+as "reached" events; :attr:`MissionRunner.current_item` is the next item not yet reached.
 """
 
 from __future__ import annotations
@@ -11,14 +18,41 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.core.references import SetpointReference, SetpointSpec, TrajectoryReference, TrajectorySpec
+from companion.core.references import (
+    PathReference,
+    PathSpec,
+    SetpointReference,
+    SetpointSpec,
+    StreamSpec,
+    TrajectoryReference,
+    TrajectorySpec,
+    TrajectoryStream,
+)
 
-PhaseSpec = TrajectorySpec | SetpointSpec
+PhaseSpec = TrajectorySpec | SetpointSpec | PathSpec | StreamSpec
 HOLD = -1
 
 
 def phase_kind(spec: PhaseSpec) -> str:
-    return "trajectory" if isinstance(spec, TrajectorySpec) else "setpoint"
+    """The phase's NMPC formulation while it moves (a path's stop hold is "setpoint": MissionRunner.kind)."""
+    return "setpoint" if isinstance(spec, SetpointSpec) else "trajectory"
+
+
+def phase_items(spec: PhaseSpec) -> tuple[int, ...]:
+    """The mission items a phase reports reached, in order."""
+    if isinstance(spec, PathSpec):
+        return spec.items
+    if isinstance(spec, SetpointSpec):
+        return spec.items
+    return ()
+
+
+def _phase_item(spec: PhaseSpec) -> int | None:
+    if isinstance(spec, PathSpec):
+        return spec.item
+    if isinstance(spec, SetpointSpec) and spec.items:
+        return spec.items[0]
+    return None
 
 
 @dataclass(frozen=True)
@@ -34,13 +68,18 @@ class Mission:
 
 @dataclass
 class PhaseEvent:
-    """A phase transition: ``kind`` is ``started``, ``completed`` or ``failed``."""
+    """A phase transition: ``kind`` is ``started``, ``completed``, ``failed`` or ``reached``.
+
+    ``item``: the mission item: for ``reached`` the item reached (once per item; ``reason`` names it),
+    for the others the phase's stop item (None for phases not built from mission items).
+    """
 
     kind: str
     index: int
     name: str
     t: float
     reason: str = ""
+    item: int | None = None
 
 
 @dataclass
@@ -48,10 +87,32 @@ class MissionRunner:
     mission: Mission
     index: int = -2  # -2 not started, HOLD (-1) station-keeping before the first phase
     phase_start: float = 0.0
-    reference: TrajectoryReference | SetpointReference | None = None
+    reference: TrajectoryReference | SetpointReference | PathReference | TrajectoryStream | None = None
     finished: bool = False
     failed: bool = False
     events: list[PhaseEvent] = field(default_factory=list)
+    # Per phase: when its target / stop was first reached (vehicle time), the next path mark, whether a
+    # path's reference has ended. Per mission: the items reached.
+    _reached_at: float | None = field(default=None, init=False, repr=False)
+    _next_mark: int = field(default=0, init=False, repr=False)
+    _path_ended: bool = field(default=False, init=False, repr=False)
+    _reached: set[int] = field(default_factory=set, init=False, repr=False)
+    _items: tuple[int, ...] | None = field(default=None, init=False, repr=False)
+
+    @property
+    def items(self) -> tuple[int, ...]:
+        """Every mission item of the mission's phases, in order."""
+        if self._items is None:
+            self._items = tuple(seq for spec in self.mission.phases for seq in phase_items(spec))
+        return self._items
+
+    @property
+    def current_item(self) -> int | None:
+        """The next mission item not yet reached (MISSION_CURRENT); None when none is left or none exists."""
+        for seq in self.items:
+            if seq not in self._reached:
+                return seq
+        return None
 
     @property
     def spec(self) -> PhaseSpec:
@@ -61,7 +122,9 @@ class MissionRunner:
 
     @property
     def kind(self) -> str:
-        return "setpoint" if self.index == HOLD else phase_kind(self.spec)
+        if self.index == HOLD or (isinstance(self.spec, PathSpec) and self._path_ended):
+            return "setpoint"
+        return phase_kind(self.spec)
 
     def start(self, t: float, x: np.ndarray) -> list[PhaseEvent]:
         if self.mission.hold_s > 0:
@@ -77,14 +140,52 @@ class MissionRunner:
     def _begin(self, index: int, t: float, x: np.ndarray) -> list[PhaseEvent]:
         self.index = index
         self.phase_start = t
+        self._reached_at = None
+        self._next_mark = 0
+        self._path_ended = False
         spec = self.spec
         if isinstance(spec, TrajectorySpec):
             self.reference = TrajectoryReference(spec)
+        elif isinstance(spec, PathSpec):
+            self.reference = PathReference(spec, np.asarray(x[:3], dtype=float), float(x[3]))
+        elif isinstance(spec, StreamSpec):
+            spec.stream.seed(x[:3], float(x[3]))
+            self.reference = spec.stream
         else:
             self.reference = SetpointReference(spec, x[:3], float(x[3]))
-        ev = PhaseEvent("started", index, spec.name, t)
+        ev = PhaseEvent("started", index, spec.name, t, item=_phase_item(spec))
         self.events.append(ev)
-        return [ev]
+        return [ev, *self._marks(0.0, t)]
+
+    def _reach(self, seqs, t: float) -> list[PhaseEvent]:
+        out = []
+        for seq in seqs:
+            if seq in self._reached:
+                continue
+            self._reached.add(seq)
+            out.append(PhaseEvent("reached", self.index, self.spec.name, t, f"item {seq}", item=seq))
+        self.events.extend(out)
+        return out
+
+    def _arrive(self, dist: float, tolerance: float, hold_s: float, items, t: float) -> tuple[bool, list[PhaseEvent]]:
+        """Within ``tolerance`` for the first time: the items are reached; done ``hold_s`` after that."""
+        events: list[PhaseEvent] = []
+        if self._reached_at is None and dist <= tolerance:
+            self._reached_at = t
+            events = self._reach(items, t)
+        done = self._reached_at is not None and t - self._reached_at >= hold_s - 1e-9
+        return done, events
+
+    def _marks(self, tau: float, t: float) -> list[PhaseEvent]:
+        """"reached" events of a path's items whose marks the reference has passed by phase time tau."""
+        ref = self.reference
+        if not isinstance(ref, PathReference):
+            return []
+        due = []
+        while self._next_mark < len(ref.marks) and ref.marks[self._next_mark][0] <= tau + 1e-9:
+            due.append(ref.marks[self._next_mark][1])
+            self._next_mark += 1
+        return self._reach(due, t)
 
     def local_time(self, t: float) -> float:
         return t - self.phase_start
@@ -101,22 +202,38 @@ class MissionRunner:
             return [ev, *self._begin(0, t, x)]
         spec, tau = self.spec, self.local_time(t)
         done, failed, reason = False, False, ""
+        events: list[PhaseEvent] = []
         if isinstance(spec, TrajectorySpec):
             done = tau >= spec.duration_s - 1e-9
-        else:
+        elif isinstance(spec, PathSpec):
+            ref = self.reference
+            assert isinstance(ref, PathReference)
+            events += self._marks(tau, t)
+            if tau >= ref.duration_s - 1e-9:
+                self._path_ended = True
+                dist = float(np.linalg.norm(np.asarray(x[:3]) - ref.end))
+                done, arrived = self._arrive(dist, spec.tolerance, spec.hold_s, spec.final_items, t)
+                events += arrived
+                if self._reached_at is None and tau >= ref.duration_s + spec.timeout_s:
+                    failed = True
+                    reason = (f"end of the path not reached {spec.timeout_s:g} s after its reference ended "
+                              f"(distance {dist:.2f} m)")
+        elif isinstance(spec, SetpointSpec):
             dist = float(np.linalg.norm(np.asarray(x[:3]) - np.asarray(spec.target)))
-            done = dist <= spec.tolerance
-            if not done and tau >= spec.timeout_s:
+            done, arrived = self._arrive(dist, spec.tolerance, spec.hold_s, spec.items, t)
+            events += arrived
+            if self._reached_at is None and tau >= spec.timeout_s:
                 failed, reason = True, f"target not reached within {spec.timeout_s:g} s (distance {dist:.2f} m)"
         if failed:
             self.finished = self.failed = True
-            ev = PhaseEvent("failed", self.index, spec.name, t, reason)
+            ev = PhaseEvent("failed", self.index, spec.name, t, reason, item=_phase_item(spec))
             self.events.append(ev)
-            return [ev]
+            return [*events, ev]
         if not done:
-            return []
-        events = [PhaseEvent("completed", self.index, spec.name, t)]
-        self.events.append(events[0])
+            return events
+        ev = PhaseEvent("completed", self.index, spec.name, t, item=_phase_item(spec))
+        self.events.append(ev)
+        events.append(ev)
         if self.index + 1 < len(self.mission.phases):
             events += self._begin(self.index + 1, t, x)
         else:

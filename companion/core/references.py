@@ -109,8 +109,12 @@ class SetpointSpec:
         target: (x, y, z) in NED [m].
         speed: cruise speed of the virtual reference [m/s].
         accel: its acceleration and deceleration [m/s^2].
-        tolerance: the phase completes when the vehicle is this close to the target [m].
-        timeout_s: the phase fails after this long [s].
+        tolerance: the vehicle has reached the target when it is this close to it [m].
+        timeout_s: the phase fails when the target is not reached this long after the phase began [s]
+            (``math.inf``: never).
+        hold_s: the phase completes this long after the target was first reached [s]; 0 completes on
+            reaching it (the paper's Phase 2), ``math.inf`` never completes (position hold).
+        items: mission items reported reached when the target is first reached.
     """
 
     name: str
@@ -119,6 +123,8 @@ class SetpointSpec:
     accel: float
     tolerance: float
     timeout_s: float
+    hold_s: float = 0.0
+    items: tuple[int, ...] = ()
 
 
 class SetpointReference:
@@ -166,3 +172,678 @@ class SetpointReference:
         dp = ds[:, None] * self.direction
         psi = move_to_branch(np.full(len(tau), self.heading), psi_branch)
         return body_reference(p, dp, psi, np.zeros(len(tau)))
+
+
+# ----- paths through mission items ---------------------------------------------------------------
+@dataclass(frozen=True)
+class PathPoint:
+    """A point of a :class:`PathSpec`: passed through, or stopped at when it is the last element.
+
+    Attributes:
+        seq: the mission item it comes from.
+        position: (x, y, z) NED [m].
+        speed: the path speed in force on the way to it [m/s].
+        also: non-navigation items (speed changes) after it, reported reached where they take effect.
+    """
+
+    seq: int
+    position: tuple[float, float, float]
+    speed: float
+    also: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class PathOrbit:
+    """An orbit of a :class:`PathSpec` (MAV_CMD_NAV_LOITER_TURNS).
+
+    Attributes:
+        centre: (x, y, z) NED [m]; z is the depth where the orbit begins.
+        radius: [m], > 0.
+        turns: number of turns, > 0 (fractional allowed).
+        direction: +1 clockwise seen from above (psi increasing, NED), -1 counter-clockwise.
+        z_end: depth at the end of the turns [m]; the depth changes linearly over the turns, blended
+            to level over the first and last ``ORBIT_BLEND_RAD`` so that entry and exit are C1.
+        speed: the path speed in force on the way to it and around it [m/s].
+    """
+
+    seq: int
+    centre: tuple[float, float, float]
+    radius: float
+    turns: float
+    direction: int
+    z_end: float
+    speed: float
+    also: tuple[int, ...] = ()
+
+
+PathElement = PathPoint | PathOrbit
+
+
+@dataclass(frozen=True)
+class PathSpec:
+    """A C1 path from the vehicle's position at phase begin through ``elements`` to a stop.
+
+    The reference (:class:`PathReference`) starts and ends at rest. After it has ended the phase holds
+    its end point ("setpoint" kind): the last element is reached when the vehicle is within
+    ``tolerance`` of it, the phase completes ``hold_s`` later and fails when it is not reached
+    ``timeout_s`` after the reference ended.
+
+    Attributes:
+        accel: path acceleration and deceleration [m/s^2].
+        max_speed: (horizontal speed [m/s], |vertical speed| [m/s], |yaw rate| [rad/s]) of the reference.
+        max_turn: bound on u_d r_d [m/s^2] (the centripetal sway force m_x u r of the feed-forward).
+        max_yaw_step: largest step of r_d where the curvature jumps (the joins are C1, not C2) [rad/s].
+        yaw_accel: yaw acceleration of a turn on the spot at a corner [rad/s^2].
+        start_items: non-navigation items reported reached when the phase starts.
+    """
+
+    name: str
+    elements: tuple[PathElement, ...]
+    accel: float
+    max_speed: tuple[float, float, float]
+    max_turn: float = math.inf
+    max_yaw_step: float = 0.15
+    yaw_accel: float = 0.2
+    tolerance: float = 0.5
+    hold_s: float = 0.0
+    timeout_s: float = 600.0
+    start_items: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.elements:
+            raise ValueError(f"path {self.name!r}: no elements")
+        if not (self.accel > 0 and all(v > 0 for v in self.max_speed) and self.max_turn > 0
+                and self.max_yaw_step > 0 and self.yaw_accel > 0 and self.tolerance > 0):
+            raise ValueError(f"path {self.name!r}: accel, speed limits and tolerance must be > 0")
+        if not (self.hold_s >= 0 and self.timeout_s > 0):
+            raise ValueError(f"path {self.name!r}: hold_s must be >= 0 and timeout_s > 0")
+
+    @property
+    def item(self) -> int:
+        """The stop's mission item."""
+        return self.elements[-1].seq
+
+    @property
+    def items(self) -> tuple[int, ...]:
+        """Every mission item of the phase, in the order they are reached."""
+        out = list(self.start_items)
+        for el in self.elements:
+            out += [el.seq, *el.also]
+        return tuple(out)
+
+    @property
+    def final_items(self) -> tuple[int, ...]:
+        """The items reported when the vehicle is within tolerance of the stop."""
+        return (self.elements[-1].seq, *self.elements[-1].also)
+
+
+#: Depth changes of an orbit are blended over this much of the orbit at each end [rad].
+ORBIT_BLEND_RAD = 0.5
+_EPS = 1e-6  # [m]: shorter chords are treated as zero
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 1e-12 else np.zeros_like(v)
+
+
+def _hermite(a, b, ma, mb, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cubic Hermite positions and d/du at u (n,) between a and b with end derivatives ma, mb."""
+    u = u[:, None]
+    u2, u3 = u * u, u * u * u
+    p = (2 * u3 - 3 * u2 + 1) * a + (u3 - 2 * u2 + u) * ma + (3 * u2 - 2 * u3) * b + (u3 - u2) * mb
+    d = (6 * u2 - 6 * u) * a + (3 * u2 - 4 * u + 1) * ma + (6 * u - 6 * u2) * b + (3 * u2 - 2 * u) * mb
+    return p, d
+
+
+def _node_tangent(a: np.ndarray, p: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Catmull-Rom-like tangent at a pass-through point p between a and b (chord-length, |t| <= 1).
+
+    The horizontal part is dropped next to a vertical leg and the vertical part where the depth does not
+    change monotonically through p (and limited to 3x the chords' slopes), so that the curve neither
+    swings sideways into a dive nor overshoots in depth; a zero tangent makes p a corner (stop, turn).
+    """
+    c0, c1 = p - a, b - p
+    l0, l1 = float(np.linalg.norm(c0)), float(np.linalg.norm(c1))
+    if l0 < _EPS and l1 < _EPS:
+        return np.zeros(3)
+    if l0 < _EPS:
+        return c1 / l1
+    if l1 < _EPS:
+        return c0 / l0
+    t = (b - a) / (l0 + l1)
+    if math.hypot(c0[0], c0[1]) <= 1e-3 * l0 or math.hypot(c1[0], c1[1]) <= 1e-3 * l1:
+        t[:2] = 0.0
+    z0, z1 = c0[2], c1[2]
+    if z0 * z1 <= 0 or abs(z0) <= 1e-3 * l0 or abs(z1) <= 1e-3 * l1:
+        t[2] = 0.0
+    else:
+        t[2] = math.copysign(min(abs(t[2]), 3 * abs(z0) / l0, 3 * abs(z1) / l1), t[2])
+    return t if float(np.linalg.norm(t)) > 1e-9 else np.zeros(3)
+
+
+def _circle_point(o: PathOrbit, phi: float, z: float) -> np.ndarray:
+    return np.array([o.centre[0] + o.radius * math.cos(phi), o.centre[1] + o.radius * math.sin(phi), z])
+
+
+def _circle_tangent(o: PathOrbit, phi: float) -> np.ndarray:
+    return np.array([-o.direction * math.sin(phi), o.direction * math.cos(phi), 0.0])
+
+
+def _tangent_angle(o: PathOrbit, q: np.ndarray, entering: bool) -> float | None:
+    """Angle of the point of the circle whose tangent line (in the orbit's direction) passes through q.
+
+    Entering: the line from q arrives there; leaving: the line leaves from there toward q. None when q
+    is inside the circle.
+    """
+    dx, dy = q[0] - o.centre[0], q[1] - o.centre[1]
+    dist = math.hypot(dx, dy)
+    if dist <= o.radius * (1 + 1e-9):
+        return None
+    theta, beta = math.atan2(dy, dx), math.acos(o.radius / dist)
+    for phi in (theta + beta, theta - beta):
+        chord = _circle_point(o, phi, 0.0)[:2] - q[:2]
+        along = float(chord @ _circle_tangent(o, phi)[:2])
+        if (along > 0) == entering:
+            return phi
+    return theta + beta  # unreachable: one of the two tangent points always fits
+
+
+class PathReference:
+    """The reference of a :class:`PathSpec`, built at phase begin from the vehicle's position and heading.
+
+    Geometry: cubic Hermite segments between the points (tangents from :func:`_node_tangent`, scaled to
+    the chord), orbits entered and left along their tangent lines; sampled into a table over arc length
+    s (nodes <= 2 cm apart, finer where the heading turns), interpolated with Hermite cubics in s.
+    Heading: the horizontal tangent direction, held where it vanishes (at the start: the vehicle's
+    heading); at a corner (zero tangent) the reference stops and turns on the spot. Speed: a
+    forward-backward pass on v(s)^2 under the path speed of each piece, the horizontal, vertical and yaw
+    rate limits, ``max_turn`` and ``max_yaw_step``, with ``accel``; constant acceleration between nodes.
+    Evaluation is a table look-up (vectorised).
+
+    Attributes:
+        duration_s: time of the reference from start to rest at the end [s].
+        end: the end point (3,).
+        marks: ((t, seq), ...) when the reference reaches each item before the stop, in order.
+        element_times: ((seq, t_begin, t_end), ...) per element: for an orbit the entry and the end of
+            its turns, for a point the time it is passed (twice).
+    """
+
+    def __init__(self, spec: PathSpec, start: np.ndarray, start_psi: float) -> None:
+        self.spec = spec
+        self.start = np.asarray(start, dtype=float).copy()
+        self._build(float(start_psi))
+
+    # -- geometry ----------------------------------------------------------------------------------
+    def _anchors(self) -> tuple[list[np.ndarray], list[np.ndarray], list[float], list[float]]:
+        """Entry and exit points of each element, and each orbit's entry / exit angle."""
+        els = self.spec.elements
+        m = len(els)
+
+        def rough(k: int) -> np.ndarray:
+            el = els[k]
+            return np.asarray(el.position if isinstance(el, PathPoint) else el.centre, dtype=float)
+
+        entry: list[np.ndarray] = [rough(k) for k in range(m)]
+        exit_: list[np.ndarray] = [rough(k) for k in range(m)]
+        phi_in = [0.0] * m
+        phi_out = [0.0] * m
+        orbits = [k for k in range(m) if isinstance(els[k], PathOrbit)]
+        for _ in range(4 if orbits else 1):
+            for k in orbits:
+                o = els[k]
+                assert isinstance(o, PathOrbit)
+                prev = self.start if k == 0 else exit_[k - 1]
+                phi = _tangent_angle(o, prev, entering=True)
+                if phi is None:  # coming from inside the circle: a quarter turn ahead of it
+                    dx, dy = prev[0] - o.centre[0], prev[1] - o.centre[1]
+                    base = math.atan2(dy, dx) if math.hypot(dx, dy) > _EPS else 0.0
+                    phi = base + o.direction * math.pi / 2
+                phi_in[k] = phi
+                entry[k] = _circle_point(o, phi, o.centre[2])
+                end = phi + o.direction * 2 * math.pi * o.turns
+                phi_out[k] = end
+                if k + 1 < m:
+                    nxt = entry[k + 1]
+                    out = _tangent_angle(o, nxt, entering=False)
+                    if out is None:
+                        dx, dy = nxt[0] - o.centre[0], nxt[1] - o.centre[1]
+                        out = math.atan2(dy, dx) - o.direction * math.pi / 2 if math.hypot(dx, dy) > _EPS else end
+                    extra = (o.direction * (out - end)) % (2 * math.pi)
+                    if extra > 2 * math.pi - 1e-6:
+                        extra = 0.0
+                    phi_out[k] = end + o.direction * extra
+                exit_[k] = _circle_point(o, phi_out[k], o.z_end)
+        return entry, exit_, phi_in, phi_out
+
+    def _build(self, start_psi: float) -> None:
+        spec = self.spec
+        els = spec.elements
+        m = len(els)
+        entry, exit_, phi_in, phi_out = self._anchors()
+        # Tangent at each element's entry and exit.
+        t_in: list[np.ndarray] = []
+        t_out: list[np.ndarray] = []
+        for k, el in enumerate(els):
+            prev = self.start if k == 0 else exit_[k - 1]
+            if isinstance(el, PathOrbit):
+                t_in.append(_circle_tangent(el, phi_in[k]))
+                t_out.append(_circle_tangent(el, phi_out[k]))
+            elif k + 1 < m:
+                t = _node_tangent(prev, entry[k], entry[k + 1])
+                t_in.append(t)
+                t_out.append(t)
+            else:
+                t = _unit(entry[k] - prev)
+                t_in.append(t)
+                t_out.append(t)
+        t_start = _unit(entry[0] - self.start)
+        if not t_start.any():
+            t_start = t_in[0]
+        # Rough length for the table resolution.
+        est = float(np.linalg.norm(entry[0] - self.start))
+        for k, el in enumerate(els):
+            if isinstance(el, PathOrbit):
+                est += el.radius * 2 * math.pi * (el.turns + 1) + abs(el.z_end - el.centre[2])
+            if k + 1 < m:
+                est += float(np.linalg.norm(entry[k + 1] - exit_[k]))
+        ds = max(0.02, est / 200_000)
+        # Segments: (positions (n, 3), unit tangents (n, 3), piece = the element whose speed applies).
+        segs: list[tuple[np.ndarray, np.ndarray, int]] = []
+        mark_seg: list[int] = []  # per element: it is reached where segment mark_seg[k] begins
+        begin_seg: list[int] = []  # per orbit: its turns begin where segment begin_seg[k] begins
+
+        def hermite(a, b, ta, tb, piece):
+            length = float(np.linalg.norm(b - a))
+            if length < _EPS:
+                return
+            ma, mb = length * ta, length * tb
+            pc, dc = _hermite(a, b, ma, mb, np.linspace(0.0, 1.0, 65))
+            arc = float(np.linalg.norm(np.diff(pc, axis=0), axis=1).sum())
+            hd = np.arctan2(dc[:, 1], dc[:, 0])
+            turn = float(np.abs(np.diff(np.unwrap(hd))).sum())
+            n = max(5, math.ceil(arc / ds) + 1, math.ceil(turn / 0.01) + 1)
+            u = np.linspace(0.0, 1.0, n)
+            p, d = _hermite(a, b, ma, mb, u)
+            # Where a tangent is zero (a corner) the direction is the limit from inside the segment.
+            small = np.linalg.norm(d, axis=1) < 1e-9 * length
+            if small.any():
+                d[small] = _hermite(a, b, ma, mb, np.clip(u[small], 1e-6, 1 - 1e-6))[1]
+            p[0], p[-1] = a, b
+            segs.append((p, _unit_rows(d), piece))
+
+        def orbit(o: PathOrbit, phi0: float, lam_total: float, z0: float, z1: float, blend: bool, piece: int):
+            if lam_total <= 1e-12:
+                return
+            n = max(5, math.ceil(lam_total * max(o.radius, 1.0) / ds) + 1, math.ceil(lam_total / 0.01) + 1)
+            lam = np.linspace(0.0, lam_total, n)
+            phi = phi0 + o.direction * lam
+            z, dz = _blended_depth(lam, lam_total, z0, z1, blend)
+            p = np.column_stack([o.centre[0] + o.radius * np.cos(phi), o.centre[1] + o.radius * np.sin(phi), z])
+            d = np.column_stack([-o.direction * o.radius * np.sin(phi), o.direction * o.radius * np.cos(phi), dz])
+            segs.append((p, _unit_rows(d), piece))
+
+        prev_pt, prev_t = self.start, t_start
+        for k, el in enumerate(els):
+            begin_seg.append(len(segs))
+            hermite(prev_pt, entry[k], prev_t, t_in[k], k)
+            if isinstance(el, PathOrbit):
+                begin_seg[-1] = len(segs)
+                lam = 2 * math.pi * el.turns
+                orbit(el, phi_in[k], lam, el.centre[2], el.z_end, True, k)
+                mark_seg.append(len(segs))
+                if k + 1 < m:
+                    extra = el.direction * (phi_out[k] - phi_in[k]) - lam
+                    orbit(el, phi_in[k] + el.direction * lam, extra, el.z_end, el.z_end, False, k + 1)
+            else:
+                mark_seg.append(len(segs))
+            prev_pt, prev_t = exit_[k], t_out[k]
+        self._table(segs, mark_seg, begin_seg, start_psi)
+
+    def _table(self, segs, mark_seg, begin_seg, start_psi: float) -> None:
+        spec = self.spec
+        els = spec.elements
+        if segs:
+            p = np.concatenate([s[0] for s in segs])
+            tan = np.concatenate([s[1] for s in segs])
+            piece = np.concatenate([np.full(len(s[0]), s[2]) for s in segs])
+            seg_end = np.cumsum([len(s[0]) for s in segs]) - 1  # node index of each segment's end
+        else:
+            p, tan, piece = self.start[None, :].copy(), np.zeros((1, 3)), np.zeros(1, dtype=int)
+            seg_end = np.zeros(0, dtype=int)
+        # Heading: the horizontal tangent direction, held where it vanishes.
+        horiz = np.hypot(tan[:, 0], tan[:, 1])
+        raw = np.arctan2(tan[:, 1], tan[:, 0])
+        defined = horiz > 1e-6
+        idx = np.maximum.accumulate(np.where(defined, np.arange(len(raw)), -1))
+        raw = np.where(idx >= 0, raw[np.maximum(idx, 0)], start_psi)
+        psi = np.unwrap(np.concatenate([[start_psi], raw]))[1:]
+        # Merge duplicate nodes at smooth joins; keep corners (direction or heading changes) as zero-length
+        # intervals: the reference stops there and turns on the spot.
+        n = len(p)
+        keep = np.ones(n, dtype=bool)
+        stop = np.zeros(n, dtype=bool)
+        if n > 1:
+            same_place = np.linalg.norm(np.diff(p, axis=0), axis=1) < 1e-9
+            same_dir = (np.einsum("ij,ij->i", tan[1:], tan[:-1]) > 1 - 1e-9) & (np.abs(np.diff(psi)) < 1e-6)
+            dup = same_place & same_dir
+            keep[1:] = ~dup
+            corner = same_place & ~same_dir
+            stop[1:] |= corner
+            stop[:-1] |= corner
+        # The piece at a merged join is the later one but its speed cap is the lower of the two.
+        speeds = np.array([el.speed for el in els])
+        cap_piece = speeds[piece]
+        for i in np.flatnonzero(~keep):
+            cap_piece[i - 1] = min(cap_piece[i - 1], cap_piece[i])
+        new_index = np.cumsum(keep) - 1
+        p, tan, psi, piece, cap_piece, stop = (a[keep] for a in (p, tan, psi, piece, cap_piece, stop))
+        stop[0] = stop[-1] = True
+        dsn = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        s = np.concatenate([[0.0], np.cumsum(dsn)])
+        K = len(s)
+        dpsi = np.diff(psi)
+        motion = dsn > 0
+        kappa = np.where(motion, dpsi / np.where(motion, dsn, 1.0), 0.0)
+        # Speed caps at the nodes.
+        hmax, vmax, rmax = spec.max_speed
+        th = np.hypot(tan[:, 0], tan[:, 1])
+        tz = np.abs(tan[:, 2])
+        k_abs = np.zeros(K)
+        jump = np.zeros(K)
+        if K > 1:
+            k_abs[:-1] = np.abs(kappa)
+            k_abs[1:] = np.maximum(k_abs[1:], np.abs(kappa))
+            both = np.zeros(K, dtype=bool)
+            both[1:-1] = motion[:-1] & motion[1:]
+            jump[1:-1] = np.where(both[1:-1], np.abs(np.diff(kappa)), 0.0)
+        with np.errstate(divide="ignore"):
+            cap = np.minimum.reduce([
+                cap_piece,
+                hmax / th,
+                vmax / tz,
+                rmax / k_abs,
+                np.sqrt(spec.max_turn / (th * k_abs)),
+                spec.max_yaw_step / jump,
+            ]) * (1 - 1e-6)
+        cap = np.maximum(cap, 1e-4)
+        cap[stop] = 0.0
+        c = cap**2
+        a = spec.accel
+        fwd = 2 * a * s + np.minimum.accumulate(c - 2 * a * s)
+        rev = s[-1] - s
+        bwd = 2 * a * rev + np.minimum.accumulate((c - 2 * a * rev)[::-1])[::-1]
+        v = np.sqrt(np.maximum(np.minimum(fwd, bwd), 0.0))
+        # Time table: constant acceleration on motion intervals, yaw trapezoids on the spot.
+        self._rot_rate = rmax
+        dt = np.empty(K - 1)
+        acc = np.zeros(K - 1)
+        if K > 1:
+            vs = v[:-1] + v[1:]
+            dt[motion] = 2 * dsn[motion] / np.maximum(vs[motion], 1e-12)
+            acc[motion] = (v[1:][motion] ** 2 - v[:-1][motion] ** 2) / (2 * dsn[motion])
+            dt[~motion] = _turn_time(np.abs(dpsi[~motion]), rmax, spec.yaw_accel)
+        t = np.concatenate([[0.0], np.cumsum(dt)])
+        self._s, self._p, self._tan, self._psi, self._piece = s, p, tan, psi, piece
+        self._v, self._t, self._ds, self._acc, self._dpsi = v, t, dsn, acc, dpsi
+        self._motion = motion
+        self._any_turn = bool((~motion).any())
+        self._kappa = kappa
+        # Hermite cubics in s per interval, as polynomial coefficients of x = (s - s_k) / ds_k.
+        if K > 1:
+            p0, p1 = p[:-1], p[1:]
+            m0, m1 = tan[:-1] * dsn[:, None], tan[1:] * dsn[:, None]
+            self._coef = np.stack([p0, m0, 3 * (p1 - p0) - 2 * m0 - m1, 2 * (p0 - p1) + m0 + m1], axis=1)
+        self.duration_s = float(t[-1])
+        self.length_m = float(s[-1])
+        self.end = p[-1].copy()
+
+        def node_time(seg_index: int) -> float:
+            if seg_index == 0 or len(seg_end) == 0:
+                return 0.0
+            return float(t[new_index[seg_end[seg_index - 1]]])
+
+        marks = [(0.0, seq) for seq in spec.start_items]
+        times = []
+        for k, el in enumerate(els):
+            t_mark = node_time(mark_seg[k])
+            t_begin = node_time(begin_seg[k]) if isinstance(el, PathOrbit) else t_mark
+            times.append((el.seq, t_begin, t_mark))
+            if k + 1 < len(els):
+                marks += [(t_mark, seq) for seq in (el.seq, *el.also)]
+        self.marks = tuple(marks)
+        self.element_times = tuple(times)
+
+    # -- evaluation --------------------------------------------------------------------------------
+    @property
+    def nodes(self) -> np.ndarray:
+        """The table's points along the path (K, 3) (a copy)."""
+        return self._p.copy()
+
+    @property
+    def node_elements(self) -> np.ndarray:
+        """Index of the element each node's piece of path leads to (K,)."""
+        return self._piece.copy()
+
+    def element_at(self, tau: np.ndarray) -> np.ndarray:
+        """Index of the element the reference is heading for (or flying) at times ``tau``."""
+        tq = np.clip(np.atleast_1d(np.asarray(tau, dtype=float)), 0.0, self.duration_s)
+        k = np.clip(np.searchsorted(self._t, tq, side="right") - 1, 0, len(self._t) - 1)
+        k1 = np.minimum(k + 1, len(self._t) - 1)
+        return self._piece[k1]
+
+    def states(self, tau: np.ndarray, psi_branch: float) -> np.ndarray:
+        tau = np.atleast_1d(np.asarray(tau, dtype=float))
+        K = len(self._t)
+        if K == 1:
+            n = len(tau)
+            psi = move_to_branch(np.full(n, self._psi[0]), psi_branch)
+            return body_reference(np.tile(self._p[0], (n, 1)), np.zeros((n, 3)), psi, np.zeros(n))
+        tq = np.clip(tau, 0.0, self.duration_s)
+        k = np.clip(np.searchsorted(self._t, tq, side="right") - 1, 0, K - 2)
+        dt = tq - self._t[k]
+        motion = self._motion[k]
+        v0, acc = self._v[k], self._acc[k]
+        vel = np.maximum(v0 + acc * dt, 0.0)  # 0 on turns on the spot (v0 = acc = 0 there)
+        ds = self._ds[k]
+        x = np.minimum((v0 * dt + 0.5 * acc * dt * dt) / np.where(motion, ds, 1.0), 1.0)[:, None]
+        c = self._coef[k]
+        p = ((c[:, 3] * x + c[:, 2]) * x + c[:, 1]) * x + c[:, 0]
+        d = (3 * c[:, 3] * x + 2 * c[:, 2]) * x + c[:, 1]
+        norm = np.sqrt(np.einsum("ij,ij->i", d, d))
+        d = np.where((norm > 1e-12)[:, None], d / np.maximum(norm, 1e-300)[:, None], self._tan[k])
+        psi = self._psi[k] + x[:, 0] * self._dpsi[k]
+        r = vel * self._kappa[k]
+        if self._any_turn and not motion.all():
+            # Turns on the spot: yaw trapezoids.
+            turn = ~motion
+            dpsi = self._dpsi[k[turn]]
+            theta, omega = _turn_profile(np.abs(dpsi), dt[turn], self._rot_rate, self.spec.yaw_accel)
+            psi[turn] = self._psi[k[turn]] + np.sign(dpsi) * theta
+            r[turn] = np.sign(dpsi) * omega
+        h = np.hypot(d[:, 0], d[:, 1])
+        dp = np.empty((len(tau), 3))
+        dp[:, 0] = vel * h * np.cos(psi)
+        dp[:, 1] = vel * h * np.sin(psi)
+        dp[:, 2] = vel * d[:, 2]
+        psi = move_to_branch(psi, psi_branch)
+        return body_reference(p, dp, psi, r)
+
+
+def _unit_rows(d: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(d, axis=1, keepdims=True)
+    return np.where(n > 1e-12, d / np.where(n > 1e-12, n, 1.0), 0.0)
+
+
+def _blended_depth(lam: np.ndarray, total: float, z0: float, z1: float, blend: bool):
+    """Depth and d depth / d angle over an orbit: linear, blended to level at both ends."""
+    if not blend or z1 == z0:
+        return np.full(len(lam), float(z0)), np.zeros(len(lam))
+    b = min(ORBIT_BLEND_RAD, total / 4)
+    rate = (z1 - z0) / (total - b)
+    first = lam < b
+    last = lam > total - b
+    tail = (total - b) - (total - lam) ** 2 / (2 * b)
+    integral = np.where(first, lam**2 / (2 * b), np.where(last, tail, lam - b / 2))
+    ramp = np.where(first, lam / b, np.where(last, (total - lam) / b, 1.0))
+    z = z0 + rate * integral
+    z[-1] = z1
+    return z, rate * ramp
+
+
+def _turn_time(angle: np.ndarray, rate: float, accel: float) -> np.ndarray:
+    """Duration of a yaw trapezoid over ``angle`` [rad] with rate and acceleration limits."""
+    peak = np.minimum(rate, np.sqrt(angle * accel))
+    return np.where(peak > 0, angle / np.where(peak > 0, peak, 1.0) + peak / accel, 0.0)
+
+
+def _turn_profile(angle: np.ndarray, t: np.ndarray, rate: float, accel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Angle turned and yaw rate at time t into a yaw trapezoid over ``angle``."""
+    peak = np.minimum(rate, np.sqrt(angle * accel))
+    total = _turn_time(angle, rate, accel)
+    ta = peak / accel
+    t = np.clip(t, 0.0, total)
+    theta = np.where(t < ta, 0.5 * accel * t**2,
+                     np.where(t > total - ta, angle - 0.5 * accel * (total - t) ** 2, peak * (t - 0.5 * ta)))
+    omega = np.where(t < ta, accel * t, np.where(t > total - ta, accel * (total - t), peak))
+    return np.where(angle > 0, theta, 0.0), np.where(angle > 0, omega, 0.0)
+
+
+# ----- live setpoints ----------------------------------------------------------------------------
+class TrajectoryStream:
+    """A reference from live position + velocity (+ acceleration) setpoints (SET_POSITION_TARGET_*).
+
+    ``push(t, p, v, a)`` with phase-local times t [s], increasing; ``states`` interpolates with cubic
+    Hermite polynomials between the samples around tau (positions and velocities; accelerations are
+    kept for :meth:`accel_mismatch` only), extrapolates at constant velocity after the last sample for
+    up to ``extrapolate_s`` and then holds that point. Heading: the horizontal velocity's direction,
+    held below ``min_heading_speed``. Keeps the last ``max_samples`` samples. A push replaces the
+    sample arrays in one assignment, so a reader on another thread sees either the old or the new set.
+    """
+
+    def __init__(self, extrapolate_s: float = 2.0, max_samples: int = 16, min_heading_speed: float = 0.05) -> None:
+        if not (extrapolate_s >= 0 and max_samples >= 2 and min_heading_speed > 0):
+            raise ValueError("extrapolate_s >= 0, max_samples >= 2 and min_heading_speed > 0 required")
+        self.extrapolate_s = float(extrapolate_s)
+        self.max_samples = int(max_samples)
+        self.min_heading_speed = float(min_heading_speed)
+        # (t (k,), p (k, 3), v (k, 3), a (k, 3) NaN where not given, held heading (k,) NaN where none yet)
+        self._data: tuple[np.ndarray, ...] | None = None
+        self._seed: tuple[np.ndarray, float] | None = None
+
+    def seed(self, position, psi: float) -> None:
+        """Where to hold before the first sample (the runner passes the vehicle's state at phase begin)."""
+        self._seed = (np.asarray(position, dtype=float).copy(), float(psi))
+
+    @property
+    def last_t(self) -> float | None:
+        return None if self._data is None else float(self._data[0][-1])
+
+    def __len__(self) -> int:
+        return 0 if self._data is None else len(self._data[0])
+
+    def push(self, t: float, p, v, a=None) -> bool:
+        """Add a sample; False (and ignored) when t is not after the last sample's time."""
+        t = float(t)
+        p = np.asarray(p, dtype=float).reshape(3)
+        v = np.asarray(v, dtype=float).reshape(3)
+        acc = np.full(3, np.nan) if a is None else np.asarray(a, dtype=float).reshape(3)
+        if not (math.isfinite(t) and np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+            raise ValueError("trajectory sample must be finite")
+        data = self._data
+        if data is not None and t <= data[0][-1]:
+            return False
+        speed = math.hypot(v[0], v[1])
+        if speed >= self.min_heading_speed:
+            held = math.atan2(v[1], v[0])
+        elif data is not None:
+            held = float(data[4][-1])
+        else:
+            held = self._seed[1] if self._seed is not None else math.nan
+        if data is None:
+            new = (np.array([t]), p[None], v[None], acc[None], np.array([held]))
+        else:
+            keep = self.max_samples - 1
+            new = tuple(np.concatenate([old[-keep:], val[None] if np.ndim(val) else np.array([val])])
+                        for old, val in zip(data, (t, p, v, acc, held)))
+        self._data = new
+        return True
+
+    def accel_mismatch(self) -> float | None:
+        """Largest |a - a_interp| [m/s^2] at the samples pushed with an acceleration (None: none).
+
+        a_interp is the second derivative of the interpolating cubic arriving at the sample: a stream
+        whose accelerations disagree with its positions and velocities is not a consistent trajectory.
+        """
+        data = self._data
+        if data is None or len(data[0]) < 2:
+            return None
+        t, p, v, a = data[0], data[1], data[2], data[3]
+        h = np.diff(t)[:, None]
+        # Second derivative of the Hermite cubic of [t_i, t_i+1] at its end.
+        end = (6 * p[:-1] - 6 * p[1:]) / h**2 + (2 * v[:-1] + 4 * v[1:]) / h
+        given = np.all(np.isfinite(a[1:]), axis=1)
+        if not given.any():
+            return None
+        return float(np.linalg.norm(a[1:][given] - end[given], axis=1).max())
+
+    def states(self, tau: np.ndarray, psi_branch: float) -> np.ndarray:
+        tau = np.atleast_1d(np.asarray(tau, dtype=float))
+        n = len(tau)
+        data = self._data
+        if data is None:
+            if self._seed is None:
+                raise RuntimeError("trajectory stream has no samples yet")
+            pos, psi0 = self._seed
+            psi = move_to_branch(np.full(n, psi0), psi_branch)
+            return body_reference(np.tile(pos, (n, 1)), np.zeros((n, 3)), psi, np.zeros(n))
+        t, P, V, _, held = data
+        k = len(t)
+        p = np.empty((n, 3))
+        dp = np.empty((n, 3))
+        ddp = np.zeros((n, 3))
+        head_v = np.empty((n, 3))  # velocity whose direction gives the heading
+        hold = np.empty(n)
+        before = tau < t[0]
+        after = tau >= t[-1]
+        inside = ~(before | after)
+        if inside.any():
+            i = np.clip(np.searchsorted(t, tau[inside], side="right") - 1, 0, k - 2)
+            h = (t[i + 1] - t[i])[:, None]
+            x = ((tau[inside] - t[i]) / h[:, 0])[:, None]
+            p0, p1, m0, m1 = P[i], P[i + 1], V[i] * h, V[i + 1] * h
+            x2, x3 = x * x, x * x * x
+            p[inside] = (2 * x3 - 3 * x2 + 1) * p0 + (x3 - 2 * x2 + x) * m0 + (3 * x2 - 2 * x3) * p1 + (x3 - x2) * m1
+            dp[inside] = ((6 * x2 - 6 * x) * p0 + (3 * x2 - 4 * x + 1) * m0 + (6 * x - 6 * x2) * p1
+                          + (3 * x2 - 2 * x) * m1) / h
+            ddp[inside] = ((12 * x - 6) * p0 + (6 * x - 4) * m0 + (6 - 12 * x) * p1 + (6 * x - 2) * m1) / h**2
+            head_v[inside] = dp[inside]
+            hold[inside] = held[i]
+        if after.any():
+            e = np.minimum(tau[after] - t[-1], self.extrapolate_s)[:, None]
+            p[after] = P[-1] + V[-1] * e
+            moving = (tau[after] - t[-1] < self.extrapolate_s)[:, None]
+            dp[after] = np.where(moving, V[-1], 0.0)
+            head_v[after] = V[-1]
+            hold[after] = held[-1]
+        if before.any():
+            p[before] = P[0]
+            dp[before] = 0.0
+            head_v[before] = V[0]
+            hold[before] = held[0]
+        speed2 = head_v[:, 0] ** 2 + head_v[:, 1] ** 2
+        fast = speed2 >= self.min_heading_speed**2
+        hold = np.where(np.isnan(hold), psi_branch, hold)
+        psi = np.where(fast, np.arctan2(head_v[:, 1], head_v[:, 0]), hold)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            r = np.where(fast, (dp[:, 0] * ddp[:, 1] - dp[:, 1] * ddp[:, 0]) / np.where(fast, speed2, 1.0), 0.0)
+        psi = move_to_branch(psi, psi_branch)
+        return body_reference(p, dp, psi, r)
+
+
+@dataclass(frozen=True, eq=False)
+class StreamSpec:
+    """A phase that follows a :class:`TrajectoryStream` ("trajectory" kind); it never completes."""
+
+    name: str
+    stream: TrajectoryStream
