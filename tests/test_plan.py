@@ -237,6 +237,57 @@ def test_dive_then_go_turns_on_the_spot_without_swinging(params):
     assert np.allclose(S[turning, 4:7], 0.0)  # the turn is on the spot
 
 
+def random_items(rng, n):
+    items = [item(0)]
+    for k in range(1, n):
+        cmd = rng.choice([WP, WP, WP, TURNS, TIME, SPEED])
+        x, y, z = rng.uniform(-30, 30), rng.uniform(-30, 30), rng.uniform(0, 20)
+        if cmd == TURNS:
+            items.append(item(k, TURNS, x, y, z, p1=rng.uniform(0.2, 3), p3=rng.choice([-1, 1]) * rng.uniform(0.5, 8)))
+        elif cmd == SPEED:
+            items.append(item(k, SPEED, p2=rng.uniform(0.1, LIMITS.speed_fraction)))
+        elif cmd == TIME:
+            items.append(item(k, TIME, x, y, z, p1=rng.uniform(0, 5)))
+        else:
+            items.append(item(k, WP, x, y, z, p1=rng.choice([0.0, 0.0, 2.0])))
+    return items
+
+
+def test_random_missions_are_flyable_or_refused(params):
+    """Reversals, orbits next to orbits, starts inside circles, steep helices: a C1 reference within the
+    limits, or a PlanError; and the runner reaches every item once."""
+    rng = np.random.default_rng(7)
+    f = LIMITS.speed_fraction
+    u_max, _, w_max, r_max = params.speed_limits
+    flown_missions = 0
+    for _ in range(25):
+        items = random_items(rng, int(rng.integers(2, 8)))
+        try:
+            mission = compile_items(items, params, LIMITS, None)
+        except PlanError as exc:
+            assert exc.result == plan.MAV_MISSION_INVALID and "no navigation item" in exc.message
+            continue
+        flown_missions += 1
+        start, psi0 = np.asarray(mission.start_position), rng.uniform(-np.pi, np.pi)
+        for spec in mission.phases:
+            ref = PathReference(spec, start, psi0)
+            tau = np.arange(0.0, ref.duration_s + 0.04, 0.02)
+            S = ref.states(tau, psi0)
+            assert np.all(np.isfinite(S)) and np.abs(S[:, 5]).max() < 1e-12
+            assert S[:, 4].max() <= f * u_max + 1e-9 and np.abs(S[:, 6]).max() <= f * w_max + 1e-9
+            assert np.abs(S[:, 7]).max() <= f * r_max + 1e-9
+            assert np.linalg.norm(np.diff(world_velocity(S), axis=0), axis=1).max() < 0.5 * 0.02
+            assert np.allclose(S[-1, :3], spec.elements[-1].position if isinstance(spec.elements[-1], PathPoint)
+                               else ref.end)
+            start, psi0 = ref.end, S[-1, 3]
+        x0 = np.zeros(8)
+        x0[:3] = mission.start_position
+        runner, events, _, _ = drive(mission, x0, T=1.0)
+        assert runner.finished and not runner.failed
+        assert [e.item for e in events if e.kind == "reached"] == [it.seq for it in items[1:]]
+    assert flown_missions >= 20
+
+
 # ----- refusals ----------------------------------------------------------------------------------
 def refused(items, params, origin=None, limits=LIMITS):
     with pytest.raises(PlanError) as info:

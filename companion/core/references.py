@@ -231,7 +231,8 @@ class PathSpec:
     Attributes:
         accel: path acceleration and deceleration [m/s^2].
         max_speed: (horizontal speed [m/s], |vertical speed| [m/s], |yaw rate| [rad/s]) of the reference.
-        max_turn: bound on u_d r_d [m/s^2] (the centripetal sway force m_x u r of the feed-forward).
+        max_turn: bound on u_d r_d and on the normal acceleration v^2 k of the path [m/s^2] (the
+            centripetal sway force m_x u r of the feed-forward; the same bound in the vertical plane).
         max_yaw_step: largest step of r_d where the curvature jumps (the joins are C1, not C2) [rad/s].
         yaw_accel: yaw acceleration of a turn on the spot at a corner [rad/s^2].
         start_items: non-navigation items reported reached when the phase starts.
@@ -279,6 +280,10 @@ class PathSpec:
 
 #: Depth changes of an orbit are blended over this much of the orbit at each end [rad].
 ORBIT_BLEND_RAD = 0.5
+#: Largest node spacing of a path's table [m] (finer where the heading turns: <= 0.01 rad per node).
+TABLE_STEP_M = 0.05
+#: The change of curvature that limits the speed (yaw acceleration) is taken over this arc length [m].
+YAW_WINDOW_M = 0.5
 _EPS = 1e-6  # [m]: shorter chords are treated as zero
 
 
@@ -354,7 +359,7 @@ class PathReference:
 
     Geometry: cubic Hermite segments between the points (tangents from :func:`_node_tangent`, scaled to
     the chord), orbits entered and left along their tangent lines; sampled into a table over arc length
-    s (nodes <= 2 cm apart, finer where the heading turns), interpolated with Hermite cubics in s.
+    s (nodes <= TABLE_STEP_M apart, finer where the heading turns), interpolated with Hermite cubics in s.
     Heading: the horizontal tangent direction, held where it vanishes (at the start: the vehicle's
     heading); at a corner (zero tangent) the reference stops and turns on the spot. Speed: a
     forward-backward pass on v(s)^2 under the path speed of each piece, the horizontal, vertical and yaw
@@ -447,7 +452,7 @@ class PathReference:
                 est += el.radius * 2 * math.pi * (el.turns + 1) + abs(el.z_end - el.centre[2])
             if k + 1 < m:
                 est += float(np.linalg.norm(entry[k + 1] - exit_[k]))
-        ds = max(0.02, est / 200_000)
+        ds = max(TABLE_STEP_M, est / 200_000)
         # Segments: (positions (n, 3), unit tangents (n, 3), piece = the element whose speed applies).
         segs: list[tuple[np.ndarray, np.ndarray, int]] = []
         mark_seg: list[int] = []  # per element: it is reached where segment mark_seg[k] begins
@@ -557,6 +562,19 @@ class PathReference:
             both = np.zeros(K, dtype=bool)
             both[1:-1] = motion[:-1] & motion[1:]
             jump[1:-1] = np.where(both[1:-1], np.abs(np.diff(kappa)), 0.0)
+        # Curvature in 3D (the turn of the tangent per metre): the normal acceleration v^2 k3 <= max_turn,
+        # in the vertical plane as well as the horizontal one.
+        k3 = np.zeros(K)
+        if K > 1:
+            bend = np.where(motion, np.linalg.norm(np.diff(tan, axis=0), axis=1) / np.where(motion, dsn, 1.0), 0.0)
+            k3[:-1] = bend
+            k3[1:] = np.maximum(k3[1:], bend)
+        # Yaw acceleration r' = a kappa + v^2 kappa': kappa' over a window (a second difference of the
+        # heading turned while moving), and the path acceleration lowered where kappa is large.
+        alpha = spec.yaw_accel
+        turned = np.concatenate([[0.0], np.cumsum(np.where(motion, dpsi, 0.0))])
+        w = YAW_WINDOW_M
+        dkappa = np.abs(np.interp(s + w, s, turned) - 2 * turned + np.interp(s - w, s, turned)) / w**2
         with np.errstate(divide="ignore"):
             cap = np.minimum.reduce([
                 cap_piece,
@@ -564,15 +582,19 @@ class PathReference:
                 vmax / tz,
                 rmax / k_abs,
                 np.sqrt(spec.max_turn / (th * k_abs)),
+                np.sqrt(spec.max_turn / k3),
                 spec.max_yaw_step / jump,
+                np.sqrt(alpha / dkappa),
             ]) * (1 - 1e-6)
+            accel = np.minimum(spec.accel, alpha / np.abs(kappa)) if K > 1 else np.zeros(0)
         cap = np.maximum(cap, 1e-4)
         cap[stop] = 0.0
         c = cap**2
-        a = spec.accel
-        fwd = 2 * a * s + np.minimum.accumulate(c - 2 * a * s)
-        rev = s[-1] - s
-        bwd = 2 * a * rev + np.minimum.accumulate((c - 2 * a * rev)[::-1])[::-1]
+        # Forward-backward pass: v_k^2 <= v_j^2 + 2 int_j^k a ds for j < k (and backwards), in closed form.
+        reach = np.concatenate([[0.0], np.cumsum(2 * accel * dsn)])
+        fwd = reach + np.minimum.accumulate(c - reach)
+        rev = reach[-1] - reach
+        bwd = rev + np.minimum.accumulate((c - rev)[::-1])[::-1]
         v = np.sqrt(np.maximum(np.minimum(fwd, bwd), 0.0))
         # Time table: constant acceleration on motion intervals, yaw trapezoids on the spot.
         self._rot_rate = rmax
@@ -593,7 +615,11 @@ class PathReference:
         if K > 1:
             p0, p1 = p[:-1], p[1:]
             m0, m1 = tan[:-1] * dsn[:, None], tan[1:] * dsn[:, None]
-            self._coef = np.stack([p0, m0, 3 * (p1 - p0) - 2 * m0 - m1, 2 * (p0 - p1) + m0 + m1], axis=1)
+            coef = np.empty((K - 1, 4, 3))
+            coef[:, 0], coef[:, 1] = p0, m0
+            coef[:, 2] = 3 * (p1 - p0) - 2 * m0 - m1
+            coef[:, 3] = 2 * (p0 - p1) + m0 + m1
+            self._coef = coef
         self.duration_s = float(t[-1])
         self.length_m = float(s[-1])
         self.end = p[-1].copy()
