@@ -3,6 +3,11 @@
 A reference state is x_d = (x_d, y_d, z_d, psi_d, u_d, v_d, w_d, r_d): the heading follows the path
 tangent, psi_d = atan2(y_d', x_d') unwrapped (the paper's atan(y_d / x_d) is a misprint for it), the
 body-frame velocities are J_1(psi_d)^T p_d' and r_d = psi_d'.
+
+References: :class:`TrajectoryReference` (analytic expressions of time), :class:`SetpointReference`
+(the virtual reference to a target), :class:`PathReference` (a C1 path through mission items with a
+limited speed profile, built from the vehicle's position at phase begin) and :class:`TrajectoryStream`
+(live position/velocity setpoints). Each has ``states(tau, psi_branch) -> (n, 8)``.
 """
 
 from __future__ import annotations
