@@ -13,6 +13,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q torch==2.13.0
 	# bench: CasADi (the benchmark's peer) and py-spy; the companion itself needs neither.
 	$(PY) -m pip install -q -e '.[train,dev,bench]'
+	# MAVProxy for the ground-station tests, without the GUI stack it pulls in (vtk, opencv: ~1 GB)
+	# that its console mode never imports; its runtime needs (pyserial, defusedxml) are in [dev].
+	$(PY) -m pip install -q --no-deps 'MAVProxy==1.8.75'
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -172,13 +172,55 @@ def _cmd_run(args: argparse.Namespace) -> int:
         transport=args.transport, lockstep=args.lockstep, start=args.start, log_path=args.log,
         summary_path=args.summary, can_interface=args.can_interface, can_channel=args.can_channel,
         state_source=args.state_source, max_wall_s=args.max_wall, quiet=args.quiet,
-        dither=False if args.no_dither else None, tlog_path=args.tlog,
+        dither=False if args.no_dither else None, tlog_path=args.tlog, gcs=args.gcs, gcs_bind=args.gcs_bind,
+        state_dir=args.state_dir, no_gcs=args.no_gcs,
     )
     if args.json:
         print(json.dumps(summary, indent=1))
     elif args.start:
         _print_summary(summary)
     return 0 if summary["completed"] or not args.start else 1
+
+
+def _cmd_gcs(args: argparse.Namespace) -> int:
+    """A scriptable ground station: upload / download / clear / start a mission on the companion."""
+    from companion.link.gcs_client import GcsClient, GcsError, load_wpl, save_wpl
+
+    def log(text: str) -> None:
+        if not args.quiet:
+            print(text, file=sys.stderr, flush=True)
+
+    try:
+        items = load_wpl(args.file) if args.action == "upload" else None
+        with GcsClient(listen=args.listen, connect=args.connect, log=log) as gcs:
+            sysid, compid = gcs.connect(args.timeout)
+            log(f"companion {sysid}/{compid} found")
+            if args.action == "upload":
+                gcs.upload(items)
+                print(f"uploaded {len(items)} items ({max(0, len(items) - 1)} after home) from {args.file}")
+            elif args.action == "download":
+                got = gcs.download()
+                if args.file:
+                    save_wpl(got, args.file)
+                    print(f"downloaded {len(got)} items to {args.file}")
+                else:
+                    for it in got:
+                        print(f"{it.seq}\t{it.frame}\t{it.command}\t{it.param1:g}\t{it.param2:g}\t{it.param3:g}\t"
+                              f"{it.param4:g}\t{it.x:.7f}\t{it.y:.7f}\t{it.z:.2f}")
+            elif args.action == "clear":
+                gcs.clear()
+                print("mission cleared")
+            elif args.action == "start":
+                gcs.start(args.first)
+                print(f"mission started from item {args.first}")
+                if args.wait:
+                    done = gcs.follow(args.wait, lambda seq: print(f"reached item {seq}", flush=True))
+                    print("mission complete" if done else f"not complete after {args.wait:g} s")
+                    return 0 if done else 1
+    except GcsError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -266,8 +308,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="companion settings (default config/companion.toml)")
     p.add_argument("--vehicle", help="the vehicle's MAVLink UDP address HOST:PORT (overrides the config)")
     p.add_argument("--model", default="nn1", help="nn1, nn2, nn1-large, nn2-large or a model file")
-    p.add_argument("--mission", default="paper", help="mission name or file (default paper)")
-    p.add_argument("--start", action="store_true", help="arm, set MANUAL and start the mission at once")
+    p.add_argument("--mission", help="mission name or file: flown now with --start (default paper), else the "
+                                     "MIS_FILE default for AUTO")
+    p.add_argument("--start", action="store_true",
+                   help="arm and fly the mission at once, exit when it ends (else wait for the ground station)")
+    p.add_argument("--gcs", action="append", metavar="HOST:PORT",
+                   help="send to this ground station (repeatable; default [gcs] peers, 127.0.0.1:14550)")
+    p.add_argument("--gcs-bind", metavar="HOST:PORT", help="local address of the ground-station link")
+    p.add_argument("--no-gcs", action="store_true", help="no ground-station link")
+    p.add_argument("--state-dir", help="save parameters and the mission here (default [storage] state_dir)")
     p.add_argument("--transport", help="rc_override, manual_control, can_array or can_raw")
     p.add_argument("--state-source", choices=["odometry", "local_position"], help="override the state source")
     p.add_argument("--can-interface", help="python-can interface for can_* (socketcan, virtual, ...)")
@@ -282,6 +331,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("gcs", help="a scriptable ground station: upload/download/clear/start a mission")
+    p.add_argument("action", choices=["upload", "download", "clear", "start"])
+    p.add_argument("file", nargs="?", help="QGC WPL 110 file (upload: required; download: optional)")
+    p.add_argument("--listen", default="127.0.0.1:14550",
+                   help="wait for the companion here (udpin, default 127.0.0.1:14550, where it sends)")
+    p.add_argument("--connect", help="or talk to the companion's ground-station link at HOST:PORT (udpout)")
+    p.add_argument("--first", type=int, default=1, help="start: the first item (default 1)")
+    p.add_argument("--wait", type=float, help="start: follow the mission until it completes, up to this many s")
+    p.add_argument("--timeout", type=float, default=10.0, help="wait this long for the companion [s]")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd_gcs)
 
     p = sub.add_parser("demo", help="SITL + companion over UDP in lockstep: the paper's mission")
     p.add_argument("--model", default="nn1")

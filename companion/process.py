@@ -26,7 +26,7 @@ from companion.sim import LOG_COLUMNS, SimLog, summarize
 # ----- companion run ------------------------------------------------------------------------------
 def run_companion(
     model: str = "nn1",
-    mission: str = "paper",
+    mission: str | None = None,
     config: str | None = None,
     vehicle: str | None = None,
     transport: str | None = None,
@@ -41,11 +41,19 @@ def run_companion(
     quiet: bool = False,
     dither: bool | None = None,
     tlog_path: str | None = None,
+    gcs: list[str] | None = None,
+    gcs_bind: str | None = None,
+    state_dir: str | None = None,
+    no_gcs: bool = False,
 ) -> dict[str, Any]:
-    """Fly ``mission`` with ``model`` against the vehicle; returns the run's summary."""
+    """Fly ``mission`` with ``model`` against the vehicle; returns the run's summary.
+
+    ``start``: fly ``mission`` (default paper) now and end with it. Otherwise wait for the ground
+    station; ``mission`` is then the MIS_FILE default for AUTO.
+    """
     from dataclasses import replace
 
-    from companion.config import load_controller, load_mission, load_vehicle
+    from companion.config import CONFIG_DIR, load_controller, load_mission, load_vehicle
     from companion.core.autopilot import Autopilot
     from companion.link.mavlink import parse_address
     from companion.runtime import Companion, load_companion_config
@@ -54,10 +62,23 @@ def run_companion(
     params = load_vehicle()
     dt_model = load_dt_model(model, params)
     ctrl = load_controller(Path(model).stem)
-    mis = load_mission(mission)
+    missions = {p.stem: load_mission(p) for p in sorted((CONFIG_DIR / "missions").glob("*.toml"))}
+    chosen = mission if mission is not None else ("paper" if start else None)
+    mis = load_mission(chosen) if chosen is not None else next(iter(missions.values()))
+    if chosen is not None and Path(chosen).stem not in missions:
+        missions[Path(chosen).stem] = mis
+    mission_file = (sorted(missions).index(Path(chosen).stem) + 1) if chosen is not None and not start else 0
     cfg = load_companion_config(config, transport=transport, lockstep=lockstep or None,
                                 vehicle_address=parse_address(vehicle) if vehicle else None,
-                                state_source=state_source, dither=dither)
+                                state_source=state_source, dither=dither, state_dir=state_dir)
+    if gcs is not None or gcs_bind is not None or no_gcs:
+        g = cfg.gcs
+        g = replace(g, enabled=g.enabled and not no_gcs,
+                    peers=tuple(parse_address(a) for a in gcs) if gcs is not None else g.peers,
+                    bind=parse_address(gcs_bind) if gcs_bind is not None else g.bind)
+        cfg = replace(cfg, gcs=g)
+    if tlog_path is None and cfg.log_dir:
+        tlog_path = str(Path(cfg.log_dir) / time.strftime("companion-%Y%m%d-%H%M%S.tlog"))
     if can_interface or can_channel:
         cfg = replace(cfg, can=replace(cfg.can, interface=can_interface or cfg.can.interface,
                                        channel=can_channel or cfg.can.channel))
@@ -77,7 +98,16 @@ def run_companion(
         if not quiet:
             print(f"companion: t = {t:7.1f} s  {phase}", file=sys.stderr, flush=True)
 
-    comp = Companion(cfg, ap, params.full_scale_array, log=log, progress=progress, tlog_path=tlog_path)
+    comp = Companion(cfg, ap, params.full_scale_array, log=log, progress=progress, tlog_path=tlog_path,
+                     missions=missions, mission_file=mission_file)
+    if not quiet:
+        if comp.gcs is not None:
+            host, port = comp.gcs.ep.address
+            peers = ", ".join(f"{h}:{p}" for h, p in comp.cfg.gcs.peers) or "none"
+            print(f"companion: ground station link on {host}:{port} (sending to {peers})", file=sys.stderr,
+                  flush=True)
+        if tlog_path:
+            print(f"companion: telemetry log {tlog_path}", file=sys.stderr, flush=True)
 
     def on_signal(signum, _frame) -> None:
         comp.stop()
@@ -103,6 +133,8 @@ def run_companion(
         link={"rx_messages": comp.ep.stats.rx_messages, "rx_bad": comp.ep.stats.rx_bad,
               "tx_messages": comp.ep.stats.tx_messages},
         events=[e["text"] for e in comp.events],
+        tlog=tlog_path,
+        gcs=vars(comp.gcs.counters) if comp.gcs is not None else None,
         torch_imported="torch" in sys.modules,
         max_rss_mb=_max_rss_mb(),
     )
@@ -245,7 +277,7 @@ def run_demo(model: str = "nn1", scenario: str = "disturbed", mission: str = "pa
         cmd = _python() + ["companion.cli", "run", "--vehicle", f"{host}:{port}", "--model", model,
                            "--mission", mission, "--start", "--transport", transport,
                            "--log", str(comp_log), "--summary", str(comp_summary),
-                           "--tlog", str(out / f"{tag}.tlog")]
+                           "--tlog", str(out / f"{tag}.tlog"), "--state-dir", str(out / "state")]
         if speedup is None:
             cmd.append("--lockstep")
         if quiet:

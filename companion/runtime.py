@@ -25,7 +25,8 @@ import math
 import sys
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from collections import deque
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -33,11 +34,29 @@ import numpy as np
 
 from companion.config import CONFIG_DIR, read_toml
 from companion.core.autopilot import Autopilot
+from companion.core.mission import Mission
+from companion.core.plan import MissionItem, Origin, PlanError, PlanLimits, check_item, compile_items
+from companion.core.references import SetpointSpec, StreamSpec, TrajectoryStream
 from companion.core.schema import ConfigError, Section
+from companion.ground import (
+    FLYING_MODES,
+    MODE_AUTO,
+    MODE_GUIDED,
+    MODE_MANUAL,
+    MODE_NAMES,
+    MODE_POSHOLD,
+    MODE_SURFACE,
+    GcsConfig,
+    GroundLink,
+    position_target_message,
+)
 from companion.link import mavlink
 from companion.link.can import CanSettings
 from companion.link.mavlink import Address, Endpoint, Received, mav, parse_address
 from companion.link.output import OUTPUTS, Output, make_output
+from companion.link.telemetry import tick_record
+from companion.persist import atomic_write_json, load_json
+from companion.tuning import Tunables, apply, make_table
 
 MANUAL_MODE = 19
 FAILURE_MASK = 0xFFFF  # any ESC failure flag takes the axis out
@@ -64,6 +83,16 @@ class CompanionConfig:
     state_timeout_s: float = 1.0
     deadline_fraction: float = 0.5
     lockstep: bool = False
+    gcs: GcsConfig = field(default_factory=GcsConfig)
+    state_dir: str | None = None  # parameters and mission saved here (None: not saved)
+    log_dir: str | None = None  # every run's .tlog goes here (None: only with --tlog)
+    mission_speed: float = 0.5
+    mission_accel: float = 0.05
+    acceptance_m: float = 0.5
+    min_depth_m: float = 0.0
+    max_depth_m: float = 100.0
+    max_range_m: float = 5000.0
+    stream_stale_s: float = 1.0
 
 
 def load_companion_config(path: str | Path | None = None, **overrides: Any) -> CompanionConfig:
@@ -108,9 +137,42 @@ def load_companion_config(path: str | Path | None = None, **overrides: Any) -> C
     timeout = fs.number("state_timeout_s", positive=True)
     frac = fs.number("deadline_fraction", positive=True, maximum=1.0)
     fs.done()
+    gs = root.section("gcs")
+    gcs_sysid = gs.integer("system_id", 0, minimum=0, maximum=255)
+    allowed = gs.raw("allowed_system_ids")
+    if not isinstance(allowed, list) or not allowed or not all(
+            isinstance(a, int) and not isinstance(a, bool) and 1 <= a <= 255 for a in allowed):
+        raise gs.error("allowed_system_ids", "expected a non-empty list of system ids 1..255")
+    peers_raw = gs.raw("peers")
+    if not isinstance(peers_raw, list):
+        raise gs.error("peers", "expected a list of HOST:PORT strings")
+    try:
+        peers = tuple(parse_address(str(p)) for p in peers_raw)
+    except ValueError as exc:
+        raise gs.error("peers", str(exc)) from None
+    gcs = GcsConfig(gs.boolean("enabled"), address(gs, "bind"), peers, gcs_sysid or None,
+                    gs.integer("component_id", minimum=1, maximum=255), tuple(allowed),
+                    gs.number("relay_rate_hz", nonnegative=True, maximum=1000.0),
+                    gs.integer("max_items", minimum=2, maximum=10000))
+    gs.done()
+    mi = root.section("mission")
+    mission_kw = dict(mission_speed=mi.number("speed", positive=True), mission_accel=mi.number("accel", positive=True),
+                      acceptance_m=mi.number("acceptance_m", positive=True),
+                      min_depth_m=mi.number("min_depth_m", nonnegative=True),
+                      max_depth_m=mi.number("max_depth_m", positive=True),
+                      max_range_m=mi.number("max_range_m", positive=True),
+                      stream_stale_s=mi.number("setpoint_stale_s", positive=True))
+    mi.done()
+    if mission_kw["min_depth_m"] >= mission_kw["max_depth_m"]:
+        raise ConfigError(src, "mission.min_depth_m", "must be below max_depth_m")
+    st = root.section("storage")
+    state_dir = st.string("state_dir") or None
+    log_dir = st.string("log_dir") or None
+    st.done()
     root.done()
     cfg = CompanionConfig(v_addr, v_sys, v_comp, bind, sysid, compid, source, rate, retries, cmd_timeout,
-                          transport, refresh, dither, can, timeout, frac)
+                          transport, refresh, dither, can, timeout, frac, False, gcs, state_dir, log_dir,
+                          **mission_kw)
     return replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
 
 
@@ -168,18 +230,22 @@ class Counters:
 
 
 class Companion:
-    """The process's core: owns the endpoint, the threads, the autopilot and the output.
+    """The process's core: owns the endpoints, the threads, the autopilot and the output.
 
     Args:
         cfg: companion settings.
-        autopilot: the transport-independent controller (mission loaded).
+        autopilot: the transport-independent controller (its mission is the one ``--start`` flies).
         full_scale: the vehicle's full-scale force per axis (config/vehicle.toml [command]).
         log: called with each tick's record (dict), or None.
         progress: called with (t, phase name) now and then, or None.
+        tlog_path: record both links, both directions, to this .tlog.
+        missions: the config's missions by name (selectable for AUTO with MIS_FILE).
+        mission_file: the MIS_FILE default (0: the uploaded mission).
     """
 
     def __init__(self, cfg: CompanionConfig, autopilot: Autopilot, full_scale: np.ndarray,
-                 log=None, progress=None, tlog_path=None) -> None:
+                 log=None, progress=None, tlog_path=None, missions: dict[str, Mission] | None = None,
+                 mission_file: int = 0) -> None:
         self.cfg = cfg
         self.ap = autopilot
         self.T = autopilot.model.T
@@ -187,11 +253,12 @@ class Companion:
         if abs(per_tick - round(per_tick)) > 1e-9 or round(per_tick) < 1:
             raise ConfigError("companion.toml", "mavlink.state_rate_hz",
                               f"T = {self.T} s must be a whole number of samples at {cfg.state_rate_hz} Hz")
+        self.tlog = mavlink.TlogWriter(tlog_path) if tlog_path is not None else None
         self.ep = Endpoint(cfg.bind, [cfg.vehicle_address], cfg.system_id, cfg.component_id, learn_peers=False)
-        if tlog_path is not None:
-            self.ep.tlog = mavlink.TlogWriter(tlog_path)
+        self.ep.tlog = self.tlog
         self._t0 = time.monotonic()
         self.vehicle = (cfg.vehicle_system_id, cfg.vehicle_component_id)
+        self.full_scale = full_scale
         self.output: Output = make_output(cfg.transport, self.ep, self.vehicle, full_scale, cfg.can, cfg.dither)
         self.assembler = StateAssembler(cfg.state_source)
         self.counters = Counters()
@@ -202,26 +269,101 @@ class Companion:
         self._lock = threading.Lock()
         self._new_state = threading.Event()
         self._latest: StateSample | None = None
+        self._last_state: StateSample | None = None
         self._bad_pending: str | None = None
         self._last_sample_t = -math.inf
+        self._rate = 1.0  # vehicle seconds per wall second (a SITL may run faster than real time)
         self._acks: dict[int, int] = {}
         self._ack_cv = threading.Condition(self._lock)
         self.vehicle_heartbeat: float | None = None
         self.vehicle_seen: float | None = None
         self.vehicle_armed = False
         self.vehicle_mode: int | None = None
+        self.origin: Origin | None = None
         self._failed_reported: frozenset[int] = frozenset()
         self._threads: list[threading.Thread] = []
         self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="nmpc")
         self.completed = False
         self.finished = False
+        self.exit_on_complete = False
         self._pending: concurrent.futures.Future | None = None
         self._last_plan: np.ndarray | None = None
         self._plan_age = 0
+        self.failsafe: str | None = None
+        # ----- what the ground station controls ---------------------------------------------------
+        self.mode = MODE_MANUAL
+        self._has_plan = False  # the autopilot has a mission or hold to fly in the current mode
+        self._flying_items = False  # AUTO on the uploaded mission (its items are reported)
+        self.mission_state = 0
+        self._requests: deque = deque()  # run by the control loop at its next tick boundary
+        self._setpoints: deque = deque()
+        self._stream = None  # the active TrajectoryStream in GUIDED, with its phase start
+        self._stream_t0 = 0.0
+        self._stream_last_t = -math.inf
+        self._limited: dict[str, float] = {}
+        self.config_missions = dict(sorted((missions or {}).items()))
+        self.tunables = Tunables(
+            nmpc=autopilot.settings,
+            limits=PlanLimits(speed=cfg.mission_speed, accel=cfg.mission_accel, acceptance_m=cfg.acceptance_m,
+                              min_depth_m=cfg.min_depth_m, max_depth_m=cfg.max_depth_m,
+                              max_range_m=cfg.max_range_m),
+            state_timeout_s=cfg.state_timeout_s, deadline_fraction=cfg.deadline_fraction,
+            transport=cfg.transport, stream_stale_s=cfg.stream_stale_s, mission_file=mission_file)
+        speed_max = 0.8 * float(autopilot.params.speed_limit_array[0])
+        self.table = make_table(self.tunables, speed_max, list(self.config_missions))
+        self._params_dirty = False
+        self._load_params()
+        self.table.on_change = self._param_changed
+        self.gcs: GroundLink | None = GroundLink(self, cfg.gcs, self.tlog) if cfg.gcs.enabled else None
+        self._load_mission()
+
+    # ----- persistence ---------------------------------------------------------------------------------
+    def _state_path(self, name: str) -> Path | None:
+        return Path(self.cfg.state_dir) / name if self.cfg.state_dir else None
+
+    def _load_params(self) -> None:
+        path = self._state_path("params.json")
+        saved = load_json(path) if path is not None else None
+        if not isinstance(saved, dict):
+            return
+        for name, value in saved.items():
+            why = self.table.set(str(name), value) if isinstance(value, (int, float)) else f"{name}: not a number"
+            if why is not None:
+                self._note(f"saved parameter not applied: {why}")
+        self.tunables = apply(self.table.values, self.tunables)
+        self.ap.reconfigure(self.tunables.nmpc)
+
+    def _param_changed(self, name: str, value: float) -> None:
+        self._params_dirty = True
+        path = self._state_path("params.json")
+        if path is not None:
+            atomic_write_json(path, dict(self.table.values))
+
+    def _load_mission(self) -> None:
+        path = self._state_path("mission.json")
+        saved = load_json(path) if path is not None else None
+        if self.gcs is None or not isinstance(saved, dict):
+            return
+        try:
+            items = [MissionItem(**it) for it in saved["items"]]
+            current = int(saved.get("current", 0))
+        except (KeyError, TypeError, ValueError) as exc:
+            self._note(f"saved mission not loaded: {exc}")
+            return
+        self.gcs.missions.set_items(items, current if 0 <= current < len(items) else 0)
+        self._note(f"loaded the saved mission: {max(0, len(items) - 1)} items, current {current}")
+
+    def _save_mission(self, items: list[MissionItem], current: int) -> None:
+        path = self._state_path("mission.json")
+        if path is not None:
+            atomic_write_json(path, {"items": [asdict(it) for it in items], "current": current})
 
     # ----- threads ---------------------------------------------------------------------------------
     def start(self) -> None:
-        for target, name in ((self._reader, "mavlink-reader"), (self._heartbeat, "heartbeat")):
+        targets = [(self._reader, "mavlink-reader"), (self._heartbeat, "heartbeat")]
+        if self.gcs is not None:
+            targets.append((self._gcs_reader, "gcs-reader"))
+        for target, name in targets:
             th = threading.Thread(target=target, name=name, daemon=True)
             th.start()
             self._threads.append(th)
@@ -233,6 +375,12 @@ class Companion:
         while not self._stop.is_set():
             self.ep.send(self.ep.encoder.heartbeat_encode(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID,
                                                           0, 0, mav.MAV_STATE_ACTIVE))
+            if self.gcs is not None:
+                try:
+                    self.gcs.heartbeat()
+                    self.send_mission_current()
+                except Exception as exc:  # noqa: BLE001 - the heartbeat never stops
+                    self._note(f"gcs heartbeat: {exc!r}")
             self._stop.wait(1.0)
 
     def _reader(self) -> None:
@@ -244,12 +392,20 @@ class Companion:
                     self.counters.ignored += 1
                     self._note(f"ignored {rx.msg.get_type()}: {exc}")
 
+    def _gcs_reader(self) -> None:
+        assert self.gcs is not None
+        while not self._stop.is_set():
+            self.gcs.poll_once(0.05)
+
     def _on_message(self, rx: Received) -> None:
         msg = rx.msg
         kind = msg.get_type()
         if (msg.get_srcSystem(), msg.get_srcComponent()) != self.vehicle:
-            return  # state and status only from the vehicle (other traffic: the ground-station issue)
+            self.counters.ignored += 1
+            return  # state and status only from the vehicle (ground stations use the GCS link)
         self.vehicle_seen = rx.rx_time  # any message: no need to wait for the next 1 Hz heartbeat
+        if self.gcs is not None:
+            self.gcs.relay(rx)
         if kind == "HEARTBEAT":
             self.vehicle_heartbeat = rx.rx_time
             self.vehicle_armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -264,6 +420,10 @@ class Companion:
                                if 0 <= i - msg.index < 4 and msg.failure_flags[i - msg.index] & FAILURE_MASK)
             with self._lock:
                 self._failed_reported = failed
+        elif kind == "GPS_GLOBAL_ORIGIN":
+            if mavlink.finite(msg.latitude, msg.longitude, msg.altitude) and abs(msg.latitude) <= 90e7 \
+                    and abs(msg.longitude) <= 180e7:
+                self.origin = Origin(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
         elif kind == "STATUSTEXT":
             pass
         else:
@@ -282,9 +442,14 @@ class Companion:
                     self.counters.backwards += 1
                     self._flag_bad(f"vehicle clock ran backwards ({sample.t:.3f} s < {self._last_sample_t:.3f} s)")
                 return  # a repeat of the same sample: already answered
-            self._last_sample_t = sample.t
             with self._lock:
+                prev = self._last_state
+                if prev is not None and sample.rx_time > prev.rx_time + 1e-3 and sample.t - prev.t < 1.0:
+                    rate = (sample.t - prev.t) / (sample.rx_time - prev.rx_time)
+                    self._rate = 0.9 * self._rate + 0.1 * min(max(rate, 0.1), 1e3)
+                self._last_sample_t = sample.t
                 self._latest = sample
+                self._last_state = sample
                 self.counters.samples += 1
             self._new_state.set()
 
@@ -302,6 +467,15 @@ class Companion:
         self.events.append({"text": text, "severity": severity})
         self._note(text)
         self.ep.send(mavlink.statustext(self.ep, text, severity))
+        if self.gcs is not None:
+            self.gcs.statustext(text, severity)
+
+    def statustext_limited(self, text: str, severity: int, period_s: float = 2.0) -> None:
+        """A STATUSTEXT at most every ``period_s`` for the same text (a refused stream would flood)."""
+        now = time.monotonic()
+        if now - self._limited.get(text, -math.inf) >= period_s:
+            self._limited[text] = now
+            self.statustext(text, severity)
 
     def command(self, command: int, *params: float, retries: int | None = None) -> int | None:
         """COMMAND_LONG to the vehicle with retries; the MAV_RESULT, or None on no answer."""
@@ -340,6 +514,8 @@ class Companion:
             res = self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, ids.get(name, 290), iv)
             if res != mav.MAV_RESULT_ACCEPTED:
                 self._note(f"SET_MESSAGE_INTERVAL {name}: {'no answer' if res is None else f'result {res}'}")
+        if self.gcs is not None:  # the local frame's geodetic origin, for global mission items
+            self.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, retries=1)
 
     def arm_and_manual(self) -> bool:
         res = self.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MANUAL_MODE)
@@ -350,6 +526,7 @@ class Companion:
         if res != mav.MAV_RESULT_ACCEPTED:
             self.statustext(f"arming failed ({res})", mav.MAV_SEVERITY_ERROR)
             return False
+        self.vehicle_armed = True
         return True
 
     def _send(self, tau: np.ndarray) -> None:
@@ -357,9 +534,205 @@ class Companion:
         safe = np.clip(np.where(np.isfinite(tau), tau, 0.0), -lim, lim)  # never an out-of-limit command
         self.output.send(safe)
 
+    def position(self) -> np.ndarray | None:
+        s = self._last_state
+        return None if s is None else s.x[:3].copy()
+
+    # ----- the ground station's requests (called from the GCS threads) ------------------------------------
+    def _queue(self, fn) -> None:
+        self._requests.append(fn)
+
+    def _hold(self, name: str, target) -> Mission:
+        lim = self.tunables.limits
+        spec = SetpointSpec(name, tuple(float(v) for v in target), lim.speed, lim.accel, lim.acceptance_m,
+                            math.inf, hold_s=math.inf)
+        return Mission(name, (spec,))
+
+    def _auto_mission(self, first: int) -> tuple[Mission | None, str]:
+        """The mission AUTO flies (MIS_FILE), from item ``first``; or None and why not."""
+        choice = self.tunables.mission_file
+        if choice > 0:
+            names = list(self.config_missions)
+            if choice > len(names):
+                return None, f"MIS_FILE {choice}: no such mission"
+            return self.config_missions[names[choice - 1]], ""
+        items = self.gcs.missions.items if self.gcs is not None else []
+        if len(items) < 2:
+            return None, "no mission: upload one (or set MIS_FILE to a config mission)"
+        try:
+            return compile_items(items, self.ap.params, self.tunables.limits, self.origin, first=first), ""
+        except PlanError as exc:
+            return None, f"mission cannot be flown: {exc}"
+
+    def request_mode(self, mode: int) -> tuple[int, str]:
+        if mode not in MODE_NAMES:
+            names = ", ".join(f"{n} ({m})" for m, n in MODE_NAMES.items())
+            return mav.MAV_RESULT_UNSUPPORTED, f"mode {mode} not supported: {names}"
+        mission = None
+        if mode == MODE_AUTO:
+            first = self.gcs.missions.current if self.gcs is not None and self.gcs.missions.current >= 1 else 1
+            mission, why = self._auto_mission(first)
+            if mission is None:
+                return mav.MAV_RESULT_DENIED, f"AUTO refused: {why}"
+        self._set_mode(mode, mission)
+        return mav.MAV_RESULT_ACCEPTED, ""
+
+    def _set_mode(self, mode: int, mission: Mission | None) -> None:
+        self.mode = mode
+        self._queue(lambda sample: self._enter_mode(mode, mission, sample))
+        self.statustext(f"mode {MODE_NAMES[mode]}", mav.MAV_SEVERITY_INFO)
+
+    def request_mission_start(self, first: int) -> tuple[int, str]:
+        if not self.vehicle_armed:
+            return mav.MAV_RESULT_DENIED, "MISSION_START refused: arm first"
+        mission, why = self._auto_mission(first)
+        if mission is None:
+            return mav.MAV_RESULT_DENIED, f"MISSION_START refused: {why}"
+        if self.gcs is not None:
+            self.gcs.missions.current = first
+        self._set_mode(MODE_AUTO, mission)
+        return mav.MAV_RESULT_ACCEPTED, ""
+
+    def request_set_current(self, seq: int) -> str | None:
+        if self.mode == MODE_AUTO and self._flying_items:
+            mission, why = self._auto_mission(seq)
+            if mission is None:
+                return why
+            self._queue(lambda sample: self._enter_mode(MODE_AUTO, mission, sample))
+        if self.gcs is not None:
+            self._save_mission(self.gcs.missions.items, seq)
+        return None
+
+    def gcs_arm(self, arm: bool) -> int:
+        if arm:
+            if self.vehicle_seen is None:
+                return mav.MAV_RESULT_TEMPORARILY_REJECTED
+            ok = self.arm_and_manual()
+            if ok:
+                self._queue(lambda sample: self.ap.resume())
+            return mav.MAV_RESULT_ACCEPTED if ok else mav.MAV_RESULT_FAILED
+        res = self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+        if res == mav.MAV_RESULT_ACCEPTED:
+            self.vehicle_armed = False
+        return mav.MAV_RESULT_FAILED if res is None else res
+
+    def check_item(self, item: MissionItem) -> None:
+        check_item(item, self.tunables.limits, self.ap.params, self.origin)
+
+    def check_mission(self, items: list[MissionItem]) -> None:
+        compile_items(items, self.ap.params, self.tunables.limits, self.origin)
+
+    def store_mission(self, items: list[MissionItem]) -> None:
+        """A new mission was accepted: save it first (raises if it cannot be saved), then stop the old one."""
+        self._save_mission(items, 0)
+        if self.mode == MODE_AUTO and self._flying_items:
+            self._set_mode(MODE_POSHOLD, None)
+            self.statustext("new mission: holding position; AUTO starts it", mav.MAV_SEVERITY_NOTICE)
+
+    def on_new_ground_station(self, src: tuple[int, int]) -> None:
+        names = list(self.config_missions)
+        if names:
+            listing = ", ".join(f"{i + 1} {n}" for i, n in enumerate(names))
+            self.statustext(f"MIS_FILE: 0 uploaded, {listing}"[:50], mav.MAV_SEVERITY_INFO)
+
+    def queue_setpoint(self, sp) -> None:
+        self._setpoints.append(sp)
+
+    def send_mission_current(self) -> None:
+        if self.gcs is None:
+            return
+        ms = self.gcs.missions
+        if self.tunables.mission_file == 0 and not ms.items:
+            state = mav.MISSION_STATE_NO_MISSION
+        else:
+            state = self.mission_state or mav.MISSION_STATE_NOT_STARTED
+        ms.send_current(state)
+
+    # ----- applied by the control loop at a tick boundary -----------------------------------------------
+    def _apply_requests(self, sample: StateSample) -> None:
+        if self._params_dirty:
+            self._params_dirty = False
+            new = apply(self.table.values, self.tunables)
+            if new.nmpc != self.tunables.nmpc:
+                self.ap.reconfigure(new.nmpc)
+                self._note(f"controller settings changed at t={sample.t:.2f} s")
+            if new.transport != self.tunables.transport:
+                try:
+                    out = make_output(new.transport, self.ep, self.vehicle, self.full_scale, self.cfg.can,
+                                      self.cfg.dither)
+                except Exception as exc:  # noqa: BLE001 - e.g. no CAN interface: keep the old output
+                    self.statustext(f"OUT_TRANSPORT {new.transport} failed: {exc}"[:50], mav.MAV_SEVERITY_ERROR)
+                    new = replace(new, transport=self.tunables.transport)
+                else:
+                    self.output.close()
+                    self.output = out
+                    self.statustext(f"thrust output now {new.transport}", mav.MAV_SEVERITY_NOTICE)
+            self.tunables = new
+        while self._requests:
+            self._requests.popleft()(sample)
+        if self.mode == MODE_GUIDED:
+            self._guided(sample)
+
+    def _enter_mode(self, mode: int, mission: Mission | None, sample: StateSample) -> None:
+        x = sample.x
+        self._stream = None
+        self._flying_items = False
+        if mode == MODE_MANUAL:
+            self._has_plan = False
+            return
+        if mode == MODE_AUTO and mission is not None:
+            self.ap.set_mission(mission)
+            self._flying_items = self.tunables.mission_file == 0
+            self.mission_state = mav.MISSION_STATE_ACTIVE
+            self.statustext(f"mission {mission.name} started", mav.MAV_SEVERITY_NOTICE)
+        elif mode == MODE_SURFACE:
+            self.ap.set_mission(self._hold("surface", (x[0], x[1], self.tunables.limits.min_depth_m)))
+        else:
+            self.ap.set_mission(self._hold("poshold" if mode == MODE_POSHOLD else "guided", x[:3]))
+        self._has_plan = True
+        self.send_mission_current()
+
+    def _guided(self, sample: StateSample) -> None:
+        """Take the queued setpoints (GUIDED): a position, or a position+velocity stream."""
+        now_v = sample.t
+        while self._setpoints:
+            sp = self._setpoints.popleft()
+            t_sp = sample.t - max(0.0, sample.rx_time - sp.rx_time) * self._rate  # on the vehicle clock
+            if sp.v is None:
+                self._stream = None
+                self.ap.set_mission(self._hold("guided", sp.p))
+                self._has_plan = True
+                continue
+            if self._stream is None:
+                self._stream = TrajectoryStream()
+                self._stream_t0 = now_v
+                self.ap.set_mission(Mission("guided-stream", (StreamSpec("stream", self._stream),)))
+                self._has_plan = True
+                self.statustext("GUIDED: tracking the setpoint stream", mav.MAV_SEVERITY_INFO)
+            if self._stream.push(t_sp - self._stream_t0, sp.p, sp.v, sp.a):
+                self._stream_last_t = t_sp
+        if self._stream is not None and now_v - self._stream_last_t > self.tunables.stream_stale_s:
+            last = self._stream.states(np.array([self._stream_last_t - self._stream_t0]), float(sample.x[3]))[0]
+            self._stream = None
+            self.ap.set_mission(self._hold("guided", last[:3]))
+            self.statustext("setpoint stream stale: holding the last point", mav.MAV_SEVERITY_WARNING)
+
+    def _mission_done(self, sample: StateSample, out) -> None:
+        failed = self.ap.runner.failed
+        self.mission_state = mav.MISSION_STATE_COMPLETE
+        self._flying_items = False
+        self.statustext("mission failed: holding position" if failed else "mission complete: holding position",
+                        mav.MAV_SEVERITY_WARNING if failed else mav.MAV_SEVERITY_NOTICE)
+        self.ap.set_mission(self._hold("hold", sample.x[:3]))
+        self.send_mission_current()
+
     # ----- the control loop ------------------------------------------------------------------------------
     def run(self, start: bool = True, vehicle_timeout_s: float = 10.0, max_wall_s: float | None = None) -> bool:
-        """Connect, start the mission (arm, MANUAL) and fly it; returns whether it completed."""
+        """Connect and fly; returns whether the mission completed.
+
+        ``start``: arm, set MANUAL on the vehicle and fly the autopilot's mission now, ending when it
+        ends (``companion run --start``). Otherwise wait in MANUAL for the ground station.
+        """
         self.start()
         try:
             if not self.wait_for_vehicle(vehicle_timeout_s):
@@ -368,34 +741,41 @@ class Companion:
                            f"(is it running? is --vehicle right?)")
                 return False
             self.request_streams()
-            if not start:
-                self._stop.wait(max_wall_s) if max_wall_s else self._stop.wait()
-                return False
-            if not self.arm_and_manual():
-                return False
-            self.statustext(f"mission {self.ap.runner.mission.name} started", mav.MAV_SEVERITY_NOTICE)
+            if start:
+                if not self.arm_and_manual():
+                    return False
+                self.exit_on_complete = True
+                self.mode = MODE_AUTO
+                self._has_plan = True
+                self.mission_state = mav.MISSION_STATE_ACTIVE
+                self.statustext(f"mission {self.ap.runner.mission.name} started", mav.MAV_SEVERITY_NOTICE)
             self._fly(max_wall_s)
         finally:
             self._shutdown()
         return self.completed
 
+    def _active(self) -> bool:
+        return self.vehicle_armed and self.mode in FLYING_MODES and self._has_plan
+
     def _fly(self, max_wall_s: float | None) -> None:
         T = self.T
         wall_end = None if max_wall_s is None else time.monotonic() + max_wall_s
-        # In lockstep the vehicle's clock waits for us, so a slow machine is not a dead link.
-        stale_s = self.cfg.state_timeout_s if not self.cfg.lockstep else max(10.0, self.cfg.state_timeout_s)
         t_start: float | None = None
         next_tick = 0.0
         last_tick_t: float | None = None
         command = np.zeros(4)
-        failsafe: str | None = None
         last_good = time.monotonic()
         last_sent = 0.0
         failed_now: frozenset[int] = frozenset()
+        was_active = False
+        idle_pace: tuple[float, float] | None = None  # (vehicle t, wall) when idling began (lockstep)
         while not self._stop.is_set():
             if wall_end is not None and time.monotonic() > wall_end:
                 self._note("wall-clock limit reached")
                 break
+            # In lockstep the vehicle's clock waits for us, so a slow machine is not a dead link.
+            timeout = self.tunables.state_timeout_s
+            stale_s = timeout if not self.cfg.lockstep else max(10.0, timeout)
             self._new_state.wait(min(0.1, self.cfg.refresh_s))
             now = time.monotonic()
             with self._lock:
@@ -403,13 +783,13 @@ class Companion:
                 sample, self._latest = self._latest, None
                 bad, self._bad_pending = self._bad_pending, None
             if sample is None:
-                if bad is None and failsafe is None and now - last_good > stale_s:
+                if bad is None and self.failsafe is None and now - last_good > stale_s:
                     bad = f"no state for {stale_s:g} s"
-                if bad is not None and failsafe is None:
-                    failsafe = bad
+                if bad is not None and self.failsafe is None:
+                    self.failsafe = bad
                     self.counters.failsafe_events += 1
                     self.statustext(f"failsafe: {bad}: neutral thrust", mav.MAV_SEVERITY_CRITICAL)
-                if failsafe is not None:
+                if self.failsafe is not None:
                     command = np.zeros(4)
                     if bad is not None or now - last_sent >= self.cfg.refresh_s:
                         self._send(command)  # a bad sample is answered too (lockstep waits for it)
@@ -419,13 +799,35 @@ class Companion:
                     last_sent = now
                 continue
             last_good = now
-            if failsafe is not None:
-                self.statustext(f"failsafe cleared ({failsafe}): control resumed", mav.MAV_SEVERITY_NOTICE)
-                failsafe = None
+            if self.failsafe is not None:
+                self.statustext(f"failsafe cleared ({self.failsafe}): control resumed", mav.MAV_SEVERITY_NOTICE)
+                self.failsafe = None
                 self.ap.resume()
             if t_start is None:
                 t_start, next_tick = sample.t, sample.t
             if sample.t >= next_tick - 1e-6:
+                self._apply_requests(sample)
+                active = self._active()
+                if not active:
+                    if was_active:
+                        self.ap.resume()
+                    was_active = False
+                    command = np.zeros(4)
+                    if self.cfg.lockstep:  # idle time runs at real time, not as fast as we can answer
+                        if idle_pace is None:
+                            idle_pace = (sample.t, now)
+                        ahead = (sample.t - idle_pace[0]) - (now - idle_pace[1])
+                        if ahead > 0:
+                            self._stop.wait(min(ahead, 1.0))
+                    last_tick_t = sample.t
+                    next_tick = t_start + (math.floor((sample.t - t_start) / T + 1e-6) + 1) * T
+                    self._send(command)
+                    last_sent = time.monotonic()
+                    continue
+                idle_pace = None
+                if not was_active:
+                    self.ap.resume()
+                    was_active = True
                 with self._lock:
                     reported = self._failed_reported
                 if reported != failed_now and self._pending is None:
@@ -447,9 +849,12 @@ class Companion:
                     command, out = self._tick(sample)
                     if out is not None and out.finished:
                         self.completed = not self.ap.runner.failed
-                        self.finished = True
-                        self._send(np.zeros(4))
-                        break
+                        if self.exit_on_complete:
+                            self.finished = True
+                            self._send(np.zeros(4))
+                            break
+                        self._mission_done(sample, out)
+                        command = np.zeros(4)
                 last_tick_t = sample.t
                 next_tick = t_start + (math.floor((sample.t - t_start) / T + 1e-6) + 1) * T
             else:
@@ -458,19 +863,48 @@ class Companion:
             last_sent = time.monotonic()
 
     def _telemetry(self, sample: StateSample, out) -> None:
-        """STATUSTEXT on phase changes; NAMED_VALUE_FLOAT err_3d [m], solve_ms, sqp_it every tick."""
+        """STATUSTEXT on phase changes, MISSION_ITEM_REACHED, NAMED_VALUE_FLOAT err_3d [m], solve_ms,
+        sqp_it, POSITION_TARGET_LOCAL_NED and the tick record, every tick."""
+        gcs = self.gcs
         for ev in out.events:
+            if ev.kind == "reached":
+                if ev.item is not None and self._flying_items and gcs is not None:
+                    gcs.missions.item_reached(ev.item)
+                    self.statustext(f"reached item {ev.item} at t={ev.t:.1f}s", mav.MAV_SEVERITY_INFO)
+                continue
             label = "hold" if ev.index < 0 else f"phase {ev.index + 1} {ev.name}"
             text = f"{label} {ev.kind} at t={ev.t:.1f}s" + (f": {ev.reason}" if ev.reason else "")
             self.statustext(text, mav.MAV_SEVERITY_WARNING if ev.kind == "failed" else mav.MAV_SEVERITY_INFO)
+            if ev.kind == "completed" and ev.index >= 0 and not self._flying_items and gcs is not None \
+                    and self.mode == MODE_AUTO:
+                gcs.missions.item_reached(ev.index + 1)  # a config mission: its phases count as items
+        if gcs is not None and self.mode == MODE_AUTO:
+            item = self.ap.runner.current_item if self._flying_items else self.ap.runner.index + 1
+            if item is not None and item != gcs.missions.current and item >= 0:
+                gcs.missions.current = item
+                if self._flying_items:
+                    self._save_mission(gcs.missions.items, item)
+                self.send_mission_current()
         t_ms = int(1e3 * (time.monotonic() - self._t0)) & 0xFFFFFFFF
         err = float(np.linalg.norm(sample.x[:3] - out.reference[:3]))
-        values = {b"solve_ms": 1e3 * (time.monotonic() - sample.rx_time),
+        solve_ms = 1e3 * (time.monotonic() - sample.rx_time)
+        values = {b"solve_ms": solve_ms,
                   b"sqp_it": float(out.result.iterations if out.result is not None else 0)}
         if np.isfinite(err):
             values[b"err_3d"] = err
         for name, value in values.items():
-            self.ep.send(self.ep.encoder.named_value_float_encode(t_ms, name, float(value)))
+            msg = self.ep.encoder.named_value_float_encode(t_ms, name, float(value))
+            self.ep.send(msg)
+            if gcs is not None:
+                gcs.send(msg)
+        if gcs is not None:
+            if np.all(np.isfinite(out.reference)):
+                gcs.send(position_target_message(gcs.ep, t_ms, out.reference))
+            item = gcs.missions.current if self.mode == MODE_AUTO else -1
+            res = out.result
+            gcs.send(tick_record(gcs.ep, sample.t, out.phase, item, self.mode, sample.x, out.reference,
+                                 self.output.applied(out.tau), out.d_hat, solve_ms,
+                                 res.iterations if res is not None else 0, res.status if res is not None else "none"))
 
     def _fallback(self) -> np.ndarray:
         """The shifted previous plan: its next input at each tick without a fresh solve."""
@@ -488,7 +922,9 @@ class Companion:
             if self.cfg.lockstep:
                 out = self.ap.tick(sample.t, sample.x)
             else:
-                left = max(0.0, self.cfg.deadline_fraction * self.T - (time.monotonic() - sample.rx_time))
+                # The budget is in wall time: a SITL running faster than real time shortens it.
+                budget = self.tunables.deadline_fraction * self.T / max(1.0, self._rate)
+                left = max(0.0, budget - (time.monotonic() - sample.rx_time))
                 fut = self._worker.submit(self.ap.tick, sample.t, sample.x, 0.8 * left)
                 try:
                     out = fut.result(timeout=left)
@@ -522,5 +958,7 @@ class Companion:
             self._worker.shutdown(wait=False, cancel_futures=True)
             self.output.close()
             self.ep.close()
-            if self.ep.tlog is not None:
-                self.ep.tlog.close()
+            if self.gcs is not None:
+                self.gcs.close()
+            if self.tlog is not None:
+                self.tlog.close()

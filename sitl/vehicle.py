@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.core.angles import wrap_pi
+from companion.core.plan import Origin, ned_to_geodetic
 from companion.core.vehicle import VehicleParams
 from companion.link import mavlink, thrust
 from companion.link.mavlink import Address, Endpoint, Received, mav
@@ -60,6 +61,8 @@ DEFAULT_RATES = {
     "ESC_INFO": 1.0,
     "ESC_STATUS": 0.0,
     "SERVO_OUTPUT_RAW": 4.0,
+    "GPS_GLOBAL_ORIGIN": 0.2,
+    "GLOBAL_POSITION_INT": 2.0,
     "ATTITUDE": 4.0,
     "LOCAL_POSITION_NED": 4.0,
     "ODOMETRY": 0.0,
@@ -69,6 +72,8 @@ MSG_IDS = {
     "ESC_INFO": 290,
     "ESC_STATUS": 291,
     "SERVO_OUTPUT_RAW": mav.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
+    "GPS_GLOBAL_ORIGIN": mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+    "GLOBAL_POSITION_INT": mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
     "ATTITUDE": mav.MAVLINK_MSG_ID_ATTITUDE,
     "LOCAL_POSITION_NED": mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
     "ODOMETRY": mav.MAVLINK_MSG_ID_ODOMETRY,
@@ -90,6 +95,8 @@ class SitlOptions:
     max_segment_s: longest plant step in real time [s] (a command waits at most this long).
     gcs_sysid: the first and last system id taken as ground control (MAV_GCS_SYSID[_HI]).
     rc_override_time_s: RC_OVERRIDE_TIME: a demand older than this falls back to neutral [s].
+    origin: the local frame's geodetic origin (lat, lon [deg], alt AMSL [m]): GPS_GLOBAL_ORIGIN, and
+        GLOBAL_POSITION_INT from the local position.
     """
 
     bind: Address = ("127.0.0.1", 14560)
@@ -104,6 +111,7 @@ class SitlOptions:
     gcs_sysid: tuple[int, int] = (255, 255)
     rc_override_time_s: float = 3.0
     rates: dict[str, float] = field(default_factory=dict)
+    origin: tuple[float, float, float] = (43.0900, 5.9200, 0.0)  # Toulon roadstead, sea level
 
 
 class SitlVehicle:
@@ -320,6 +328,20 @@ class SitlVehicle:
             msg = enc.odometry_encode(self.t_us, mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_FRD,
                                       float(x[0]), float(x[1]), float(x[2]), q, float(x[4]), float(x[5]), float(x[6]),
                                       0.0, 0.0, float(x[7]), nan21, nan21, 0, mav.MAV_ESTIMATOR_TYPE_MOCAP, 100)
+        elif name == "GPS_GLOBAL_ORIGIN":
+            lat, lon, alt = self.opt.origin
+            msg = enc.gps_global_origin_encode(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1e3)),
+                                               self.t_us)
+        elif name == "GLOBAL_POSITION_INT":
+            origin = Origin(*self.opt.origin)
+            lat, lon, alt = ned_to_geodetic(float(x[0]), float(x[1]), float(x[2]), origin)
+            c, s = math.cos(x[3]), math.sin(x[3])
+            vn, ve = c * x[4] - s * x[5], s * x[4] + c * x[5]
+            hdg = int(round(math.degrees(psi) * 100)) % 36000
+            msg = enc.global_position_int_encode(t_ms, int(round(lat * 1e7)), int(round(lon * 1e7)),
+                                                 int(round(alt * 1e3)), int(round(-x[2] * 1e3)),
+                                                 int(round(vn * 100)), int(round(ve * 100)), int(round(x[6] * 100)),
+                                                 hdg)
         elif name == "SYS_STATUS":
             sensors = mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
             health = sensors if not any(self.failure_flags()) else mav.MAV_SYS_STATUS_SENSOR_3D_GYRO

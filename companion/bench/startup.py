@@ -36,7 +36,8 @@ def run(model: str = "nn2", fly_s: float = 8.0) -> dict[str, Any]:
         try:
             spawn = time.time()
             comp = subprocess.Popen([sys.executable, "-m", "companion.cli", "run", "--vehicle", f"{host}:{port}",
-                                     "--model", model, "--start", "--quiet", "--summary", str(summary)],
+                                     "--model", model, "--start", "--quiet", "--summary", str(summary),
+                                     "--state-dir", str(Path(tmp) / "state")],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             time.sleep(fly_s)
             rss = _rss_mb(comp.pid)

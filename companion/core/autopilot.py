@@ -52,9 +52,25 @@ class Autopilot:
         self.dynamics = Dynamics(params)
         self.observer = InputDisturbanceObserver(model, observer_gain, np.asarray(observer_bound))
         self.runner = MissionRunner(mission)
+        self.failed_axes: set[int] = set()
 
     def set_failed_axes(self, axes: set[int]) -> None:
+        self.failed_axes = set(axes)
         self.mpc.set_failed_axes(axes)
+
+    def set_mission(self, mission: Mission) -> None:
+        """Fly ``mission`` from the next tick (its clock starts then); the disturbance estimate stays."""
+        self.runner = MissionRunner(mission)
+        self.mpc.reset()
+
+    def reconfigure(self, settings: NMPCSettings) -> None:
+        """New controller settings (horizon, weights, backend...) from the next tick."""
+        if settings == self.settings:
+            return
+        self.settings = settings
+        self.mpc = NNSQP(self.model, self.params, settings)
+        if self.failed_axes:
+            self.mpc.set_failed_axes(self.failed_axes)
 
     def fallback(self, x: np.ndarray | None = None) -> np.ndarray:
         """The thrust of a tick that could not solve (in time): the previous plan, shifted by one.

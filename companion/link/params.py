@@ -49,6 +49,8 @@ class ParamTable:
         self.order = [s.name for s in specs]
         self.values = {s.name: float(s.default) for s in specs}
         self.refused = 0
+        #: called with (name, value) after a value is accepted (to save it, to apply it later)
+        self.on_change: Callable[[str, float], None] | None = None
 
     def __getitem__(self, name: str) -> float:
         return self.values[name]
@@ -72,6 +74,8 @@ class ParamTable:
             except ValueError as exc:
                 return f"{name}: {exc}"
         self.values[name] = float(value)
+        if self.on_change is not None:
+            self.on_change(name, float(value))
         return None
 
 

@@ -1,0 +1,379 @@
+"""The companion's face to the ground station (MAVProxy, QGroundControl, scripts).
+
+To the ground station the companion is the AUV's autopilot: one MAVLink system (by default the
+vehicle's system id, component 1) that sends an autopilot HEARTBEAT (MAV_TYPE_SUBMARINE, ArduSub's
+mode numbers, so MAVProxy's ``mode`` names work), answers the mission, parameter and command
+protocols and takes live setpoints. The vehicle (ArduSub or the SITL) sits behind it on its own
+link: its telemetry is relayed (re-sent from our identity, rate-limited per message type) except
+what belongs to that link (its HEARTBEAT, COMMAND_ACK, PARAM_VALUE, mission messages). This is why
+MAVProxy and QGroundControl work at their default settings: they lock onto the first autopilot
+heartbeat and address mission, parameter and command traffic to it (see docs/mavlink.md).
+
+Modes (ArduSub's numbers): MANUAL (19) idle, neutral thrust; AUTO (3) fly the mission; GUIDED (4)
+follow SET_POSITION_TARGET_* setpoints (hold position until the first); POSHOLD (16) hold the
+position where it was entered; SURFACE (9) rise to the minimum depth above the current position.
+
+Threads: the reader (this module's :meth:`GroundLink.poll_once`, called from the companion's GCS
+reader thread) answers protocol messages at once; commands that wait for the vehicle (arming) run in a
+one-thread executor; anything that changes what the controller does is queued to the control loop
+and applied at its next tick boundary.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import math
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from companion.core.plan import (
+    MAV_FRAME_GLOBAL_INT,
+    MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+    MAV_FRAME_LOCAL_NED,
+    Origin,
+    PlanLimits,
+    check_point,
+    geodetic_to_ned,
+)
+from companion.link import mavlink
+from companion.link.mavlink import Address, Endpoint, Received, mav
+from companion.link.missions import MissionServer
+from companion.link.params import ParamServer
+
+if TYPE_CHECKING:
+    from companion.runtime import Companion
+
+MODE_AUTO, MODE_GUIDED, MODE_SURFACE, MODE_POSHOLD, MODE_MANUAL = 3, 4, 9, 16, 19
+MODE_NAMES = {MODE_AUTO: "AUTO", MODE_GUIDED: "GUIDED", MODE_SURFACE: "SURFACE", MODE_POSHOLD: "POSHOLD",
+              MODE_MANUAL: "MANUAL"}
+FLYING_MODES = (MODE_AUTO, MODE_GUIDED, MODE_SURFACE, MODE_POSHOLD)
+
+#: Vehicle messages not relayed: they belong to the vehicle link (or we answer them ourselves).
+NOT_RELAYED = frozenset({"HEARTBEAT", "COMMAND_ACK", "COMMAND_LONG", "PARAM_VALUE", "MISSION_COUNT",
+                         "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_REQUEST", "MISSION_REQUEST_INT",
+                         "MISSION_ACK", "MISSION_CURRENT", "MISSION_ITEM_REACHED", "TIMESYNC", "BAD_DATA"})
+
+# POSITION_TARGET_TYPEMASK bits
+POS_IGNORE = 0b111
+VEL_IGNORE = 0b111 << 3
+ACC_IGNORE = 0b111 << 6
+FORCE_SET = 1 << 9
+YAW_IGNORE = 1 << 10
+YAW_RATE_IGNORE = 1 << 11
+LOCAL_OFFSET_NED = 7
+
+CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT)
+
+
+@dataclass(frozen=True)
+class GcsConfig:
+    """``[gcs]`` of config/companion.toml."""
+
+    enabled: bool = True
+    bind: Address = ("127.0.0.1", 0)
+    peers: tuple[Address, ...] = (("127.0.0.1", 14550),)
+    system_id: int | None = None  # None: the vehicle's system id
+    component_id: int = 1
+    allowed_system_ids: tuple[int, ...] = (255,)
+    relay_rate_hz: float = 10.0
+    max_items: int = 500
+
+
+@dataclass
+class Setpoint:
+    """A decoded SET_POSITION_TARGET_*: a position alone, or position + velocity (+ acceleration)."""
+
+    p: np.ndarray
+    v: np.ndarray | None
+    a: np.ndarray | None
+    rx_time: float
+
+
+class SetpointError(ValueError):
+    pass
+
+
+def decode_setpoint(msg, origin: Origin | None, position: np.ndarray | None, limits: PlanLimits,
+                    speed_limits: np.ndarray, rx_time: float) -> Setpoint:
+    """Check and convert a SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT; SetpointError says why not."""
+    mask = int(msg.type_mask)
+    if mask & FORCE_SET:
+        raise SetpointError("force setpoints are not supported")
+    pos_bits, vel_bits, acc_bits = mask & POS_IGNORE, mask & VEL_IGNORE, mask & ACC_IGNORE
+    if pos_bits == POS_IGNORE:
+        raise SetpointError("velocity-only setpoints are not supported: send a position")
+    if pos_bits or vel_bits not in (0, VEL_IGNORE) or acc_bits not in (0, ACC_IGNORE):
+        raise SetpointError(f"type_mask {mask:#x}: x, y, z (and vx, vy, vz; afx, afy, afz) go together")
+    if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+        frame = int(msg.coordinate_frame)
+        p = np.array([msg.x, msg.y, msg.z], dtype=float)
+        if frame == LOCAL_OFFSET_NED:
+            if position is None:
+                raise SetpointError("an offset setpoint needs the vehicle's position")
+            p = p + position
+        elif frame != MAV_FRAME_LOCAL_NED:
+            raise SetpointError(f"frame {frame} not supported: LOCAL_NED (1) or LOCAL_OFFSET_NED (7)")
+    else:
+        frame = int(msg.coordinate_frame)
+        if frame not in (MAV_FRAME_GLOBAL_INT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            raise SetpointError(f"frame {frame} not supported: GLOBAL_INT (5) or GLOBAL_RELATIVE_ALT_INT (6)")
+        if origin is None:
+            raise SetpointError("no GPS_GLOBAL_ORIGIN from the vehicle: send local setpoints")
+        alt = float(msg.alt) + (0.0 if frame == MAV_FRAME_GLOBAL_INT else origin.alt_m)
+        p = np.array(geodetic_to_ned(msg.lat_int * 1e-7, msg.lon_int * 1e-7, alt, origin), dtype=float)
+    why = check_point(tuple(p), limits)
+    if why is not None:
+        raise SetpointError(f"position {np.round(p, 2).tolist()} outside the envelope: {why}")
+    v = a = None
+    if vel_bits == 0:
+        v = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+        f = limits.speed_fraction
+        if not np.all(np.isfinite(v)):
+            raise SetpointError("velocity not finite")
+        if math.hypot(v[0], v[1]) > f * speed_limits[0] or abs(v[2]) > f * speed_limits[2]:
+            raise SetpointError(f"velocity {np.round(v, 2).tolist()} beyond {f:g} of the speed limits "
+                                f"(u {speed_limits[0]:g}, w {speed_limits[2]:g} m/s)")
+    if acc_bits == 0 and v is not None:
+        a = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
+        if not np.all(np.isfinite(a)):
+            raise SetpointError("acceleration not finite")
+    return Setpoint(p, v, a, rx_time)
+
+
+@dataclass
+class GroundCounters:
+    rx: int = 0
+    ignored_sender: int = 0
+    commands: int = 0
+    commands_refused: int = 0
+    setpoints: int = 0
+    setpoints_refused: int = 0
+    relayed: int = 0
+
+
+class GroundLink:
+    """The GCS endpoint of ``companion`` (which owns the controller state this reads and queues to)."""
+
+    def __init__(self, comp: Companion, cfg: GcsConfig, tlog=None) -> None:
+        self.comp = comp
+        self.cfg = cfg
+        sysid = cfg.system_id if cfg.system_id is not None else comp.cfg.vehicle_system_id
+        self.ep = Endpoint(cfg.bind, cfg.peers, sysid, cfg.component_id, learn_peers=True)
+        self.ep.tlog = tlog
+        self.counters = GroundCounters()
+        self.params = ParamServer(comp.table, self.ep, comp.statustext)
+        self.missions = MissionServer(self.ep, comp.check_item, comp.check_mission, comp.store_mission,
+                                      comp.request_set_current, comp.statustext, max_items=cfg.max_items)
+        self._relay_last: dict[tuple[str, int], float] = defaultdict(float)
+        self._relay_period = 1.0 / cfg.relay_rate_hz if cfg.relay_rate_hz > 0 else math.inf
+        self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="gcs-cmd")
+        self._gcs_seen: dict[tuple[int, int], float] = {}
+
+    def close(self) -> None:
+        self._worker.shutdown(wait=False, cancel_futures=True)
+        self.ep.close()
+
+    # ----- outgoing ------------------------------------------------------------------------------
+    def heartbeat(self) -> None:
+        comp = self.comp
+        mode = comp.mode
+        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if comp.vehicle_armed:
+            base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
+        if mode in FLYING_MODES:
+            base |= mav.MAV_MODE_FLAG_GUIDED_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if mode == MODE_AUTO:
+            base |= mav.MAV_MODE_FLAG_AUTO_ENABLED
+        if comp.failsafe is not None:
+            status = mav.MAV_STATE_CRITICAL
+        else:
+            status = mav.MAV_STATE_ACTIVE if comp.vehicle_armed else mav.MAV_STATE_STANDBY
+        self.ep.send(self.ep.encoder.heartbeat_encode(mav.MAV_TYPE_SUBMARINE, mav.MAV_AUTOPILOT_GENERIC,
+                                                      base, mode, status))
+
+    def relay(self, rx: Received) -> None:
+        """Re-send one of the vehicle's messages to the ground station (at most relay_rate_hz per type)."""
+        msg = rx.msg
+        kind = msg.get_type()
+        if kind in NOT_RELAYED or not self.ep.peers:
+            return
+        key = (kind, getattr(msg, "id", 0) if kind != "STATUSTEXT" else int(rx.rx_time * 1e6))
+        if kind != "STATUSTEXT":
+            if rx.rx_time - self._relay_last[key] < self._relay_period:
+                return
+            self._relay_last[key] = rx.rx_time
+        try:
+            self.ep.send(msg)
+            self.counters.relayed += 1
+        except Exception:  # noqa: BLE001 - a message we cannot re-pack is dropped, not fatal
+            pass
+
+    def statustext(self, text: str, severity: int) -> None:
+        self.ep.send(mavlink.statustext(self.ep, text, severity))
+
+    def send(self, msg) -> None:
+        self.ep.send(msg)
+
+    def autopilot_version(self, to: Address | None = None) -> None:
+        self.ep.send(self.ep.encoder.autopilot_version_encode(
+            CAPABILITIES, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0), to)
+
+    # ----- incoming ------------------------------------------------------------------------------
+    def poll_once(self, timeout: float) -> None:
+        for rx in self.ep.poll(timeout):
+            try:
+                self.on_message(rx)
+            except Exception as exc:  # noqa: BLE001 - bad input never stops the reader
+                self.comp.counters.ignored += 1
+                self.comp._note(f"ignored {rx.msg.get_type()} from the ground station: {exc!r}")
+        try:
+            self.missions.service()
+        except Exception as exc:  # noqa: BLE001
+            self.comp._note(f"mission service: {exc!r}")
+
+    def on_message(self, rx: Received) -> None:
+        msg = rx.msg
+        self.counters.rx += 1
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if src[0] not in self.cfg.allowed_system_ids:
+            self.counters.ignored_sender += 1
+            return
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            if src not in self._gcs_seen:
+                self._gcs_seen[src] = rx.rx_time
+                self.comp.on_new_ground_station(src)
+            self._gcs_seen[src] = rx.rx_time
+            return
+        if self.params.handle(rx) or self.missions.handle(rx):
+            return
+        if kind in ("COMMAND_LONG", "COMMAND_INT"):
+            if msg.target_system in (0, self.ep.system_id) and msg.target_component in (0, self.ep.component_id):
+                self.on_command(rx)
+        elif kind == "SET_MODE":
+            if msg.target_system == self.ep.system_id:
+                result, why = self.comp.request_mode(int(msg.custom_mode))
+                if why:
+                    self.comp.statustext(why, mav.MAV_SEVERITY_WARNING)
+        elif kind in ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT"):
+            if msg.target_system == self.ep.system_id and msg.target_component in (0, self.ep.component_id):
+                self.on_setpoint(rx)
+        elif kind == "FILE_TRANSFER_PROTOCOL":
+            if msg.target_system == self.ep.system_id and msg.target_component in (0, self.ep.component_id):
+                self.ftp_nak(rx)
+
+    def ftp_nak(self, rx: Received) -> None:
+        """We serve no files: NAK any MAVLink FTP request at once, so that a ground station that tries
+        FTP first for the parameters (MAVProxy does) falls back to the parameter protocol without waiting."""
+        msg = rx.msg
+        req = bytes(msg.payload)
+        out = bytearray(251)
+        seq = (int.from_bytes(req[0:2], "little") + 1) & 0xFFFF
+        out[0:2] = seq.to_bytes(2, "little")
+        out[2] = req[2]  # session
+        out[3] = 129  # NAK
+        out[4] = 1  # one byte of data: the error
+        out[5] = req[3]  # the request's opcode
+        out[12] = 10 if req[3] == 4 else 7  # OpenFileRO: FileNotFound; anything else: UnknownCommand
+        self.ep.send(self.ep.encoder.file_transfer_protocol_encode(0, msg.get_srcSystem(), msg.get_srcComponent(),
+                                                                   list(out)), rx.addr)
+
+    def _ack(self, rx: Received, result: int) -> None:
+        msg = rx.msg
+        if result != mav.MAV_RESULT_ACCEPTED and result != mav.MAV_RESULT_IN_PROGRESS:
+            self.counters.commands_refused += 1
+        self.ep.send(self.ep.encoder.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                                        msg.get_srcComponent()), rx.addr)
+
+    def on_command(self, rx: Received) -> None:
+        msg = rx.msg
+        cmd = int(msg.command)
+        self.counters.commands += 1
+        p = [msg.param1, msg.param2, msg.param3, msg.param4]
+        comp = self.comp
+        if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+            arm = p[0] > 0.5
+
+            def run() -> None:
+                try:
+                    result = comp.gcs_arm(arm)
+                except Exception as exc:  # noqa: BLE001
+                    comp._note(f"arming: {exc!r}")
+                    result = mav.MAV_RESULT_FAILED
+                self._ack(rx, result)
+            self._worker.submit(run)
+        elif cmd == mav.MAV_CMD_DO_SET_MODE:
+            result, why = comp.request_mode(int(p[1]))
+            if why:
+                comp.statustext(why, mav.MAV_SEVERITY_WARNING)
+            self._ack(rx, result)
+        elif cmd == mav.MAV_CMD_MISSION_START:
+            result, why = comp.request_mission_start(int(p[0]) if p[0] >= 1 else 1)
+            if why:
+                comp.statustext(why, mav.MAV_SEVERITY_WARNING)
+            self._ack(rx, result)
+        elif cmd == mav.MAV_CMD_DO_SET_MISSION_CURRENT:
+            why = self.missions.set_current(int(p[0]))
+            if why:
+                comp.statustext(f"set current refused: {why}", mav.MAV_SEVERITY_WARNING)
+            self._ack(rx, mav.MAV_RESULT_ACCEPTED if why is None else mav.MAV_RESULT_DENIED)
+        elif cmd == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._ack(rx, mav.MAV_RESULT_ACCEPTED)
+            self.autopilot_version(rx.addr)
+        elif cmd == mav.MAV_CMD_REQUEST_MESSAGE:
+            self._ack(rx, self.request_message(int(p[0]), rx.addr))
+        else:
+            self._ack(rx, mav.MAV_RESULT_UNSUPPORTED)
+
+    def request_message(self, msg_id: int, to: Address) -> int:
+        comp = self.comp
+        if msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            self.autopilot_version(to)
+        elif msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
+            self.heartbeat()
+        elif msg_id == mav.MAVLINK_MSG_ID_MISSION_CURRENT:
+            comp.send_mission_current()
+        elif msg_id == mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN and comp.origin is not None:
+            o = comp.origin
+            self.ep.send(self.ep.encoder.gps_global_origin_encode(int(o.lat_deg * 1e7), int(o.lon_deg * 1e7),
+                                                                  int(o.alt_m * 1e3)), to)
+        else:
+            return mav.MAV_RESULT_DENIED
+        return mav.MAV_RESULT_ACCEPTED
+
+    def on_setpoint(self, rx: Received) -> None:
+        comp = self.comp
+        self.counters.setpoints += 1
+        if comp.mode != MODE_GUIDED:
+            self.counters.setpoints_refused += 1
+            comp.statustext_limited("setpoint refused: not in GUIDED mode", mav.MAV_SEVERITY_WARNING)
+            return
+        try:
+            sp = decode_setpoint(rx.msg, comp.origin, comp.position(), comp.tunables.limits,
+                                 comp.ap.params.speed_limit_array, rx.rx_time)
+        except SetpointError as exc:
+            self.counters.setpoints_refused += 1
+            comp.statustext_limited(f"setpoint refused: {exc}", mav.MAV_SEVERITY_WARNING)
+            return
+        comp.queue_setpoint(sp)
+
+
+def position_target_message(ep: Endpoint, time_boot_ms: int, ref: np.ndarray):
+    """POSITION_TARGET_LOCAL_NED echoing the reference now (position, NED velocity, yaw, yaw rate)."""
+    x, y, z, psi, u, v, w, r = (float(a) for a in ref)
+    c, s = math.cos(psi), math.sin(psi)
+    mask = ACC_IGNORE
+    return ep.encoder.position_target_local_ned_encode(time_boot_ms & 0xFFFFFFFF, MAV_FRAME_LOCAL_NED, mask,
+                                                       x, y, z, c * u - s * v, s * u + c * v, w, 0.0, 0.0, 0.0,
+                                                       psi, r)
+
+
+def now_ms(t0: float) -> int:
+    return int(1e3 * (time.monotonic() - t0)) & 0xFFFFFFFF

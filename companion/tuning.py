@@ -1,0 +1,113 @@
+"""The companion's parameters, as a ground station sees them (the MAVLink parameter protocol).
+
+Each parameter maps onto one field of the controller, failsafe, output or mission settings. A
+PARAM_SET is validated at once (range, choices, consistency) and answered; the control loop picks
+the accepted values up at its next tick boundary (:func:`apply`), so a tick never runs with half a
+change. Accepted values are saved (companion/persist.py) and loaded again at start-up.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+from companion.core.nmpc import NMPCSettings
+from companion.core.plan import PlanLimits
+from companion.core.qp import available_backends
+from companion.link.output import OUTPUTS
+from companion.link.params import ParamSpec, ParamTable
+
+FORMULATIONS = ("condensed", "sparse")
+TRANSPORTS = tuple(OUTPUTS)
+
+
+@dataclass(frozen=True)
+class Tunables:
+    """Everything a ground station may change, in one value (compared to see what changed)."""
+
+    nmpc: NMPCSettings
+    limits: PlanLimits
+    state_timeout_s: float
+    deadline_fraction: float
+    transport: str
+    stream_stale_s: float
+    mission_file: int  # 0: the uploaded mission; i: the i-th of the config's missions
+
+
+def param_specs(t: Tunables, speed_max: float, missions: list[str]) -> list[ParamSpec]:
+    """The parameter table for ``t`` (its values are the defaults)."""
+    n = t.nmpc
+    backends = available_backends()
+    qp_index = backends.index(n.qp_backend) if n.qp_backend in backends else 0
+    return [
+        ParamSpec("NMPC_HORIZON", n.horizon, 1, 160, True, "prediction horizon N [steps of T]"),
+        ParamSpec("NMPC_Q_POS", n.q_diag[0], 0.0, 1e4, description="Q weight on x, y, z"),
+        ParamSpec("NMPC_Q_YAW", n.q_diag[3], 0.0, 1e4, description="Q weight on psi"),
+        ParamSpec("NMPC_Q_VEL", n.q_diag[4], 0.0, 1e4, description="Q weight on u, v, w, r"),
+        ParamSpec("NMPC_R_TRAJ", n.r_trajectory, 1e-9, 10.0, description="R weight, trajectory phases"),
+        ParamSpec("NMPC_R_SETPT", n.r_setpoint, 1e-9, 10.0, description="R weight, set-point phases"),
+        ParamSpec("NMPC_QP", qp_index, 0, len(backends) - 1, True,
+                  "QP backend: " + ", ".join(f"{i} {b}" for i, b in enumerate(backends))),
+        ParamSpec("NMPC_FORM", FORMULATIONS.index(n.formulation), 0, 1, True, "QP form: 0 condensed, 1 sparse"),
+        ParamSpec("NMPC_MAX_IT", n.max_iterations, 1, 50, True, "SQP iterations per tick at most"),
+        ParamSpec("NMPC_EPS", n.eps, 1e-6, 0.1, description="SQP step tolerance (fraction of tau_max)"),
+        ParamSpec("NMPC_TR_INIT", n.trust_init, 1e-3, 2.0, description="initial trust region (fraction of tau_max)"),
+        ParamSpec("NMPC_TR_MAX", n.trust_max, 1e-2, 10.0, description="largest trust region"),
+        ParamSpec("FS_STATE_TMO", t.state_timeout_s, 0.1, 30.0, description="no state this long: neutral [s]"),
+        ParamSpec("FS_DEADLINE", t.deadline_fraction, 0.05, 1.0, description="solve deadline, fraction of T"),
+        ParamSpec("OUT_TRANSPORT", TRANSPORTS.index(t.transport), 0, len(TRANSPORTS) - 1, True,
+                  "thrust out: " + ", ".join(f"{i} {n}" for i, n in enumerate(TRANSPORTS))),
+        ParamSpec("MIS_SPEED", t.limits.speed, 0.05, speed_max, description="default path speed [m/s]"),
+        ParamSpec("MIS_ACCEL", t.limits.accel, 0.005, 0.5, description="path acceleration [m/s^2]"),
+        ParamSpec("MIS_ACC_RAD", t.limits.acceptance_m, 0.05, 20.0,
+                  description="default waypoint acceptance radius [m]"),
+        ParamSpec("MIS_FILE", t.mission_file, 0, len(missions), True,
+                  "mission for AUTO: 0 uploaded, " + ", ".join(f"{i + 1} {m}" for i, m in enumerate(missions))),
+        ParamSpec("SP_STALE_S", t.stream_stale_s, 0.2, 10.0, description="setpoint stream stale after [s]"),
+    ]
+
+
+def apply(values: dict[str, float], t: Tunables) -> Tunables:
+    """The tunables with the table's values in force (raises ValueError on an inconsistent set)."""
+    n = t.nmpc
+    q = list(n.q_diag)
+    q[0:3] = [values["NMPC_Q_POS"]] * 3
+    q[3] = values["NMPC_Q_YAW"]
+    q[4:8] = [values["NMPC_Q_VEL"]] * 4
+    backends = available_backends()
+    nmpc = replace(
+        n,
+        horizon=int(values["NMPC_HORIZON"]),
+        q_diag=tuple(q),
+        r_trajectory=values["NMPC_R_TRAJ"],
+        r_setpoint=values["NMPC_R_SETPT"],
+        qp_backend=backends[int(values["NMPC_QP"])],
+        formulation=FORMULATIONS[int(values["NMPC_FORM"])],
+        max_iterations=int(values["NMPC_MAX_IT"]),
+        eps=values["NMPC_EPS"],
+        trust_init=min(values["NMPC_TR_INIT"], values["NMPC_TR_MAX"]),
+        trust_max=values["NMPC_TR_MAX"],
+    )
+    limits = replace(t.limits, speed=values["MIS_SPEED"], accel=values["MIS_ACCEL"],
+                     acceptance_m=values["MIS_ACC_RAD"])
+    return replace(t, nmpc=nmpc, limits=limits, state_timeout_s=values["FS_STATE_TMO"],
+                   deadline_fraction=values["FS_DEADLINE"], transport=TRANSPORTS[int(values["OUT_TRANSPORT"])],
+                   stream_stale_s=values["SP_STALE_S"], mission_file=int(values["MIS_FILE"]))
+
+
+def make_table(t: Tunables, speed_max: float, missions: list[str]) -> ParamTable:
+    table = ParamTable(param_specs(t, speed_max, missions))
+
+    def consistent(name: str):
+        def check(value: float) -> None:
+            trial = dict(table.values, **{name: value})
+            if trial["NMPC_TR_INIT"] > trial["NMPC_TR_MAX"] + 1e-12:
+                raise ValueError(f"NMPC_TR_INIT {trial['NMPC_TR_INIT']:g} > NMPC_TR_MAX {trial['NMPC_TR_MAX']:g}")
+            if not math.isfinite(value):
+                raise ValueError("not finite")
+            apply(trial, t)  # builds the settings: their own validation applies
+        return check
+
+    for spec in table.specs.values():
+        spec.on_set = consistent(spec.name)
+    return table

@@ -1,0 +1,136 @@
+"""MAVProxy itself (from PyPI), at its default settings, driven by a script against the companion and
+the SITL: wp load of a QGC WPL 110 file, wp list, param show / set, mode, arming, the mission flown to
+completion with every MISSION_ITEM_REACHED, and the tracking error reported from the tlog."""
+
+from __future__ import annotations
+
+import queue
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from companion.config import CONFIG_DIR
+from companion.link.mavlink import read_tlog
+from companion.process import start_sitl, stop_process
+
+MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).parent / "mavproxy.py")
+WAYPOINTS = CONFIG_DIR / "missions" / "harbour.waypoints"
+
+pytestmark = pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="MAVProxy not installed")
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Console:
+    """MAVProxy's console over pipes: send a command line, wait for a line matching a pattern."""
+
+    def __init__(self, cmd: list[str], cwd: Path) -> None:
+        self.proc = subprocess.Popen(cmd, cwd=cwd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, text=True, bufsize=1, start_new_session=True)
+        self.lines: queue.Queue[str] = queue.Queue()
+        self.all: list[str] = []
+        threading.Thread(target=self._pump, daemon=True).start()
+
+    def _pump(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.all.append(line.rstrip())
+            self.lines.put(line.rstrip())
+
+    def send(self, line: str) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+
+    def expect(self, pattern: str, timeout: float = 30.0) -> re.Match:
+        rx = re.compile(pattern)
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            try:
+                line = self.lines.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            m = rx.search(line)
+            if m:
+                return m
+        tail = "\n".join(self.all[-40:])
+        raise AssertionError(f"MAVProxy never printed /{pattern}/ within {timeout:g} s; last lines:\n{tail}")
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.send("exit")
+                self.proc.wait(timeout=10)
+            except (OSError, subprocess.TimeoutExpired):
+                stop_process(self.proc)
+
+
+def test_mavproxy_uploads_and_flies_a_waypoint_mission(tmp_path):
+    gcs_port = free_udp_port()
+    sitl, (host, port) = start_sitl(["--scenario", "nominal", "--lockstep"])
+    comp = console = None
+    tlog = tmp_path / "companion.tlog"
+    try:
+        comp = subprocess.Popen(
+            [sys.executable, "-m", "companion.cli", "run", "--vehicle", f"{host}:{port}", "--model", "nn1",
+             "--lockstep", "--gcs", f"127.0.0.1:{gcs_port}", "--state-dir", str(tmp_path / "state"),
+             "--tlog", str(tlog), "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+            start_new_session=True)
+        console = Console([MAVPROXY, f"--master=udpin:127.0.0.1:{gcs_port}"], tmp_path)
+        console.expect(r"online system 1", 60)
+        console.expect(r"Received \d+ parameters", 60)
+        console.send("param show NMPC_HORIZON")
+        console.expect(r"NMPC_HORIZON\s+10\b")
+        console.send("param set MIS_SPEED 0.45")
+        for _ in range(20):  # MAVProxy sends the set from its idle loop; the cache changes on PARAM_VALUE
+            time.sleep(0.5)
+            console.send("param show MIS_SPEED")
+            try:
+                console.expect(r"MIS_SPEED\s+0\.4(5|4999)", 0.5)  # float32 on the wire
+                break
+            except AssertionError:
+                continue
+        else:
+            raise AssertionError("MIS_SPEED never changed: " + "\n".join(console.all[-20:]))
+        console.send(f"wp load {WAYPOINTS}")
+        console.expect(r"Sent all 6 waypoints", 30)
+        console.send("wp list")
+        console.expect(r"Saved 6 waypoints to", 30)
+        console.send("mode AUTO")
+        console.expect(r"mode AUTO", 20)
+        console.send("arm throttle")
+        console.expect(r"ARMED", 30)
+        console.expect(r"mission complete", 240)
+        console.send("disarm")
+        console.expect(r"DISARMED", 30)
+    finally:
+        if console is not None:
+            console.close()
+        stop_process(comp)
+        stop_process(sitl)
+    # MAVProxy's own log of what it received: every item reached, once, in order.
+    mav_tlog = next(tmp_path.rglob("mav.tlog"))
+    reached = [m.seq for _, m in read_tlog(mav_tlog) if m.get_type() == "MISSION_ITEM_REACHED"]
+    assert reached == [1, 2, 3, 4, 5]
+    texts = [m.text for _, m in read_tlog(mav_tlog) if m.get_type() == "STATUSTEXT"]
+    assert any("MIS_SPEED" in t or "mission" in t for t in texts)
+    # The companion's tlog reports the tracking error along the generated reference.
+    out = subprocess.run([sys.executable, "-m", "companion.cli", "report", str(tlog), "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    import json
+
+    summary = json.loads(out.stdout)
+    errs = [p["max_3d_err_m"] for p in summary["phases"] if p["max_3d_err_m"] is not None]
+    assert errs and max(errs) < 0.5, summary["phases"]
