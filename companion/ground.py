@@ -130,7 +130,7 @@ def decode_setpoint(msg, origin: Origin | None, position: np.ndarray | None, lim
         p = np.array(geodetic_to_ned(msg.lat_int * 1e-7, msg.lon_int * 1e-7, alt, origin), dtype=float)
     why = check_point(tuple(p), limits)
     if why is not None:
-        raise SetpointError(f"position {np.round(p, 2).tolist()} outside the envelope: {why}")
+        raise SetpointError(f"outside the envelope: {why} (position {np.round(p, 2).tolist()})")
     v = a = None
     if vel_bits == 0:
         v = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
@@ -191,7 +191,9 @@ class GroundLink:
             base |= mav.MAV_MODE_FLAG_GUIDED_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
         if mode == MODE_AUTO:
             base |= mav.MAV_MODE_FLAG_AUTO_ENABLED
-        if comp.failsafe is not None:
+        if not comp.ready:
+            status = mav.MAV_STATE_BOOT  # no vehicle yet (or its streams not set up)
+        elif comp.failsafe is not None:
             status = mav.MAV_STATE_CRITICAL
         else:
             status = mav.MAV_STATE_ACTIVE if comp.vehicle_armed else mav.MAV_STATE_STANDBY
@@ -216,7 +218,8 @@ class GroundLink:
             pass
 
     def statustext(self, text: str, severity: int) -> None:
-        self.ep.send(mavlink.statustext(self.ep, text, severity))
+        for msg in mavlink.statustext_chunks(self.ep, text, severity):
+            self.ep.send(msg)
 
     def send(self, msg) -> None:
         self.ep.send(msg)

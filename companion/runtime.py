@@ -290,6 +290,7 @@ class Companion:
         self._last_plan: np.ndarray | None = None
         self._plan_age = 0
         self.failsafe: str | None = None
+        self.ready = False  # the vehicle found and its streams requested
         # ----- what the ground station controls ---------------------------------------------------
         self.mode = MODE_MANUAL
         self._has_plan = False  # the autopilot has a mission or hold to fly in the current mode
@@ -466,7 +467,8 @@ class Companion:
     def statustext(self, text: str, severity: int = mav.MAV_SEVERITY_INFO) -> None:
         self.events.append({"text": text, "severity": severity})
         self._note(text)
-        self.ep.send(mavlink.statustext(self.ep, text, severity))
+        for msg in mavlink.statustext_chunks(self.ep, text, severity):
+            self.ep.send(msg)
         if self.gcs is not None:
             self.gcs.statustext(text, severity)
 
@@ -741,6 +743,7 @@ class Companion:
                            f"(is it running? is --vehicle right?)")
                 return False
             self.request_streams()
+            self.ready = True
             if start:
                 if not self.arm_and_manual():
                     return False

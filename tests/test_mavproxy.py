@@ -134,3 +134,38 @@ def test_mavproxy_uploads_and_flies_a_waypoint_mission(tmp_path):
     summary = json.loads(out.stdout)
     errs = [p["max_3d_err_m"] for p in summary["phases"] if p["max_3d_err_m"] is not None]
     assert errs and max(errs) < 0.5, summary["phases"]
+
+
+def test_companion_gcs_scripts_upload_download_and_start(tmp_path):
+    """`companion gcs upload / download / start --wait`: the same mission flown from a script."""
+    gcs_port = free_udp_port()
+    sitl, (host, port) = start_sitl(["--scenario", "nominal", "--lockstep"])
+    comp = None
+    cli = [sys.executable, "-m", "companion.cli", "gcs"]
+    listen = ["--listen", f"127.0.0.1:{gcs_port}", "--quiet"]
+    try:
+        comp = subprocess.Popen(
+            [sys.executable, "-m", "companion.cli", "run", "--vehicle", f"{host}:{port}", "--model", "nn1",
+             "--lockstep", "--gcs", f"127.0.0.1:{gcs_port}", "--state-dir", str(tmp_path / "state"), "--quiet"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        up = subprocess.run(cli + ["upload", str(WAYPOINTS)] + listen, capture_output=True, text=True, timeout=60)
+        assert up.returncode == 0, up.stderr
+        back = tmp_path / "back.waypoints"
+        down = subprocess.run(cli + ["download", str(back)] + listen, capture_output=True, text=True, timeout=60)
+        assert down.returncode == 0, down.stderr
+        sent = [line.split("\t") for line in WAYPOINTS.read_text().splitlines()[1:]]
+        got = [line.split("\t") for line in back.read_text().splitlines()[1:]]
+        assert [r[3] for r in got] == [r[3] for r in sent]  # the same commands
+        for a, b in zip(got, sent):
+            assert abs(float(a[8]) - float(b[8])) < 1e-6 and abs(float(a[9]) - float(b[9])) < 1e-6
+        start = subprocess.run(cli + ["start", "--wait", "240"] + listen, capture_output=True, text=True,
+                               timeout=300)
+        assert start.returncode == 0, start.stdout + start.stderr
+        reached = [int(line.split()[-1]) for line in start.stdout.splitlines() if line.startswith("reached item")]
+        assert reached == [1, 2, 3, 4, 5] and "mission complete" in start.stdout
+        bad = subprocess.run(cli + ["upload", str(tmp_path / "missing.waypoints")] + listen, capture_output=True,
+                             text=True, timeout=60)
+        assert bad.returncode == 1 and "no such file" in bad.stderr
+    finally:
+        stop_process(comp)
+        stop_process(sitl)

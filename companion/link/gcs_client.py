@@ -79,6 +79,7 @@ class GcsClient:
         self.target: tuple[int, int] | None = None
         self.log = log or (lambda text: None)
         self.texts: list[str] = []
+        self._chunks: dict[int, list[str]] = {}
 
     def close(self) -> None:
         self.ep.close()
@@ -100,6 +101,13 @@ class GcsClient:
                 if msg.get_type() == "STATUSTEXT":
                     text = msg.text if isinstance(msg.text, str) else msg.text.decode("ascii", "replace")
                     text = text.rstrip("\x00")
+                    ident = getattr(msg, "id", 0)
+                    if ident:  # a chunk of a longer text: put it back together
+                        self._chunks.setdefault(ident, []).append(text)
+                        if len(text) == 50:
+                            yield msg
+                            continue
+                        text = "".join(self._chunks.pop(ident))
                     self.texts.append(text)
                     self.log(f"companion: {text}")
                 yield msg
@@ -114,7 +122,8 @@ class GcsClient:
                 next_hb = time.monotonic() + 1.0
             for msg in self._recv(min(end, time.monotonic() + 0.2)):
                 if msg.get_type() == "HEARTBEAT" and msg.autopilot != mav.MAV_AUTOPILOT_INVALID \
-                        and msg.type != mav.MAV_TYPE_GCS:
+                        and msg.type != mav.MAV_TYPE_GCS and msg.system_status not in (
+                            mav.MAV_STATE_UNINIT, mav.MAV_STATE_BOOT):  # booting: no vehicle yet
                     self.target = (msg.get_srcSystem(), msg.get_srcComponent())
                     return self.target
         raise GcsError(f"no autopilot heartbeat within {timeout_s:g} s (is the companion running and sending "

@@ -313,7 +313,24 @@ def finite(*values: float) -> bool:
 
 
 def statustext(ep: Endpoint, text: str, severity: int = mav.MAV_SEVERITY_INFO) -> Message:
+    """One STATUSTEXT (the first 50 characters); :func:`statustext_chunks` for longer texts."""
     return ep.encoder.statustext_encode(severity, text[:50].encode("ascii", "replace"))
+
+
+_chunk_ids = iter(range(1, 1 << 62))
+
+
+def statustext_chunks(ep: Endpoint, text: str, severity: int = mav.MAV_SEVERITY_INFO) -> list[Message]:
+    """A text of any length as MAVLink 2 STATUSTEXT chunks (``id``, ``chunk_seq``), which MAVProxy and
+    QGroundControl put back together; a text of up to 50 characters is one plain STATUSTEXT."""
+    raw = text.encode("ascii", "replace")[:50 * 20]
+    if len(raw) <= 50:
+        return [ep.encoder.statustext_encode(severity, raw)]
+    ident = next(_chunk_ids) % 65535 + 1
+    parts = [raw[i:i + 50] for i in range(0, len(raw), 50)]
+    if len(parts[-1]) == 50:
+        parts.append(b"")  # a full last chunk: an empty one ends the text
+    return [ep.encoder.statustext_encode(severity, part, ident, seq) for seq, part in enumerate(parts)]
 
 
 def command_long(ep: Endpoint, target: tuple[int, int], command: int, *params: float) -> Message:
