@@ -888,7 +888,8 @@ class Companion:
                 if self._flying_items:
                     self._save_mission(gcs.missions.items, item)
                 self.send_mission_current()
-        t_ms = int(1e3 * (time.monotonic() - self._t0)) & 0xFFFFFFFF
+        # On the vehicle's clock: to the ground station we and the relayed telemetry are one system.
+        t_ms = int(1e3 * sample.t) & 0xFFFFFFFF
         err = float(np.linalg.norm(sample.x[:3] - out.reference[:3]))
         solve_ms = 1e3 * (time.monotonic() - sample.rx_time)
         values = {b"solve_ms": solve_ms,

@@ -345,6 +345,7 @@ class SitlVehicle:
         elif name == "SYS_STATUS":
             sensors = mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
             health = sensors if not any(self.failure_flags()) else mav.MAV_SYS_STATUS_SENSOR_3D_GYRO
+            health |= mav.MAV_SYS_STATUS_GEOFENCE  # no fence, so no breach (as ArduPilot reports it)
             msg = enc.sys_status_encode(sensors, sensors, health, 0, 16000, -1, -1, 0, 0, 0, 0, 0, 0)
         elif name == "SERVO_OUTPUT_RAW":
             n = thrust.normalise(self._applied, self.full_scale)

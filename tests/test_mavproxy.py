@@ -132,6 +132,8 @@ def test_mavproxy_uploads_and_flies_a_waypoint_mission(tmp_path):
     import json
 
     summary = json.loads(out.stdout)
+    print("\n".join(console.all))  # the exchange (pytest -s shows it; docs/ground-station.md quotes it)
+    print(json.dumps(summary["phases"], indent=1))
     errs = [p["max_3d_err_m"] for p in summary["phases"] if p["max_3d_err_m"] is not None]
     assert errs and max(errs) < 0.5, summary["phases"]
 
