@@ -10,17 +10,28 @@ first valid MAVLink packet that peer sends and answers all known peers; like ``u
 given fixed peers to talk to first. Each peer has its own parser, so frames from two peers never mix.
 Sending is thread-safe (one encoder, one sequence counter, behind a lock); receiving is done by one
 thread at a time through :meth:`Endpoint.poll`, which never blocks longer than its timeout.
+
+MAVLink 2 signing (:meth:`Endpoint.setup_signing`): the one encoder signs everything sent, and every
+per-peer parser verifies what arrives with pymavlink's rules, sharing one replay state (the last
+timestamp of each (link, system, component) stream), so a packet replayed from another address is
+still old. Refusals are counted on :class:`LinkStats` and reported to :attr:`Endpoint.on_refused`.
+Keys: :func:`load_signing_key` (a 32-byte file, permissions checked), :func:`key_from_passphrase`
+(MAVProxy's ``signing setup`` derivation). See docs/reliability.md, "Signing".
 """
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import math
+import os
 import select
 import socket
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
@@ -177,6 +188,166 @@ class LinkStats:
     rx_bad: int = 0
     tx_messages: int = 0
     tx_errors: int = 0
+    rx_signed: int = 0  # accepted with a good signature (signing on)
+    rx_unsigned_refused: int = 0  # no signature (or MAVLink 1), not on the allowed-unsigned list
+    rx_bad_signature: int = 0  # a signature that is not ours (wrong key, altered packet)
+    rx_replay: int = 0  # a good signature with an old timestamp (replayed, or a clock a minute behind)
+
+
+# ----- MAVLink 2 signing ------------------------------------------------------------------------------
+SIGNING_EPOCH = 1420070400  # 2015-01-01 00:00:00 UTC: signing timestamps count 10 µs from here
+MSG_SETUP_SIGNING = mav.MAVLINK_MSG_ID_SETUP_SIGNING
+
+#: What a ground station may send unsigned to a signing companion: only traffic that reads (the
+#: heartbeat, the parameter list and reads, a mission download) and what a radio modem injects. MAVLink
+#: FTP is here only because our FTP server serves nothing (it NAKs every request); docs/reliability.md.
+GCS_UNSIGNED_OK = frozenset({
+    mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_PARAM_REQUEST_READ, mav.MAVLINK_MSG_ID_PARAM_REQUEST_LIST,
+    mav.MAVLINK_MSG_ID_MISSION_REQUEST_LIST, mav.MAVLINK_MSG_ID_MISSION_REQUEST,
+    mav.MAVLINK_MSG_ID_MISSION_REQUEST_INT, mav.MAVLINK_MSG_ID_MISSION_ACK,
+    mav.MAVLINK_MSG_ID_RADIO_STATUS, mav.MAVLINK_MSG_ID_RADIO, mav.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL,
+})
+#: What a signing SITL vehicle takes unsigned: the read-only list (its FTP is not served at all).
+VEHICLE_INBOUND_UNSIGNED_OK = GCS_UNSIGNED_OK - {mav.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL}
+#: What the companion takes unsigned from a signing vehicle: only what a radio modem injects (a signing
+#: vehicle signs all it sends; an unsigned state message is a forgery or a misconfigured vehicle).
+VEHICLE_UNSIGNED_OK = frozenset({mav.MAVLINK_MSG_ID_RADIO_STATUS, mav.MAVLINK_MSG_ID_RADIO})
+
+
+class SigningError(ValueError):
+    """A signing key that cannot be used (missing, unsafe permissions, wrong size, bad passphrase)."""
+
+
+def signing_timestamp(now: float | None = None) -> int:
+    """Now as a MAVLink signing timestamp (10 µs units since 2015-01-01, as MAVProxy computes it)."""
+    t = time.time() if now is None else now
+    return int((max(t, SIGNING_EPOCH) - SIGNING_EPOCH) * 1e5)
+
+
+def _check_key(key: bytes, where: str) -> bytes:
+    if len(key) != 32:
+        raise SigningError(f"{where}: a signing key is 32 bytes, got {len(key)}")
+    if not any(key):
+        raise SigningError(f"{where}: an all-zero key means 'signing off' in MAVLink; use a random key")
+    return bytes(key)
+
+
+def load_signing_key(path: str | os.PathLike) -> bytes:
+    """The 32-byte key in ``path``: exactly 32 raw bytes, or 64 hex digits (surrounding whitespace
+    ignored). The file must be private to its owner (no group/other permission bits): SigningError
+    says ``chmod 600`` otherwise, and for a missing, empty or malformed file."""
+    p = Path(path)
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        raise SigningError(f"signing key file {p}: no such file") from None
+    except OSError as exc:
+        raise SigningError(f"signing key file {p}: {exc.strerror}") from None
+    if not p.is_file():
+        raise SigningError(f"signing key file {p}: not a regular file")
+    mode = st.st_mode & 0o777
+    if mode & 0o077:
+        raise SigningError(f"signing key file {p} is accessible by group or others (mode {mode:04o}): "
+                           f"run `chmod 600 {p}`")
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise SigningError(f"signing key file {p}: {exc.strerror}") from None
+    if len(data) == 32:
+        return _check_key(data, f"signing key file {p}")
+    text = data.strip()
+    if len(text) == 64:
+        try:
+            return _check_key(bytes.fromhex(text.decode("ascii")), f"signing key file {p}")
+        except (UnicodeDecodeError, ValueError):
+            pass
+    raise SigningError(f"signing key file {p}: expected exactly 32 raw bytes or 64 hex digits, got "
+                       f"{len(data)} bytes")
+
+
+def key_from_passphrase(text: str) -> bytes:
+    """The key MAVProxy's ``signing setup PASSPHRASE`` / ``signing key PASSPHRASE`` derive: SHA-256 of
+    the ASCII passphrase (MAVProxy encodes it as ASCII, so other characters are refused here too)."""
+    if not text:
+        raise SigningError("empty signing passphrase")
+    try:
+        raw = text.encode("ascii")
+    except UnicodeEncodeError:
+        raise SigningError("a signing passphrase must be ASCII (MAVProxy derives keys from ASCII)") from None
+    return hashlib.sha256(raw).digest()
+
+
+def key_from_env(name: str, environ: dict[str, str] | None = None) -> bytes:
+    """:func:`key_from_passphrase` of the environment variable ``name`` (SigningError if unset)."""
+    env = os.environ if environ is None else environ
+    value = env.get(name)
+    if value is None:
+        raise SigningError(f"environment variable {name} (the signing passphrase) is not set")
+    return key_from_passphrase(value)
+
+
+def resolve_signing_key(key_file: str | None, passphrase_env: str | None,
+                        environ: dict[str, str] | None = None) -> bytes | None:
+    """The key of ``key_file`` or of the passphrase in ``$passphrase_env``; None when both are unset."""
+    if key_file and passphrase_env:
+        raise SigningError("give a signing key file or a passphrase variable, not both")
+    if key_file:
+        return load_signing_key(key_file)
+    if passphrase_env:
+        return key_from_env(passphrase_env, environ)
+    return None
+
+
+@dataclass(frozen=True)
+class Refusal:
+    """A packet refused by signing: ``kind`` is 'unsigned', 'bad_signature' or 'replay'."""
+
+    kind: str
+    msg_id: int
+    src_system: int
+    src_component: int
+    addr: Address
+
+
+class _Parser(mav.MAVLink):
+    """pymavlink's parser, with the signature checked before the timestamp and each refusal classified.
+
+    pymavlink's ``check_signature`` records a stream's timestamp before it compares the signature, so
+    one forged packet with a far-future timestamp would make every genuine packet of that stream look
+    old; here the HMAC is compared first and pymavlink's timestamp rules (strictly newer than the
+    stream's last; a new stream at most one minute behind our clock) run only for a good signature.
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.refusals: list[tuple[str, int, int, int]] = []  # (kind, msg id, system, component)
+        self._sig_fail: str | None = None
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        key = self.signing.secret_key
+        assert key is not None
+        digest = hashlib.sha256(key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+            self._sig_fail = "bad_signature"
+            return False
+        if not super().check_signature(msgbuf, srcSystem, srcComponent):
+            self._sig_fail = "replay"
+            return False
+        return True
+
+    def decode(self, msgbuf: bytearray) -> Message:
+        self._sig_fail = None
+        try:
+            return super().decode(msgbuf)
+        except mav.MAVError as exc:
+            if self.signing.secret_key is not None and exc.message == "Invalid signature":
+                if msgbuf[0] == mav.PROTOCOL_MARKER_V2:
+                    msg_id = msgbuf[7] | (msgbuf[8] << 8) | (msgbuf[9] << 16)
+                    src = (msgbuf[5], msgbuf[6])
+                else:
+                    msg_id, src = msgbuf[5], (msgbuf[3], msgbuf[4])
+                self.refusals.append((self._sig_fail or "unsigned", msg_id, src[0], src[1]))
+            raise
 
 
 class Endpoint:
@@ -218,6 +389,47 @@ class Endpoint:
         self.stats = LinkStats()
         self.closed = False
         self.tlog: TlogWriter | None = None  # set to record both directions
+        self.signing_key: bytes | None = None  # see setup_signing
+        self._rx_signing: mav.MAVLinkSigning | None = None  # shared by every peer's parser
+        #: Called (from the polling thread) with each :class:`Refusal` when signing is on.
+        self.on_refused: Callable[[Refusal], None] | None = None
+
+    # ----- signing --------------------------------------------------------------------------------
+    def setup_signing(self, key: bytes, link_id: int = 0,
+                      allow_unsigned: Callable[[int], bool] | None = None) -> None:
+        """Sign everything sent with ``key`` and verify everything received (MAVLink 2 signing).
+
+        ``allow_unsigned(msg_id)``: whether a message without a good signature may still be taken
+        (None: none may). Timestamps start at the wall clock; outgoing ones never fall behind it, and
+        incoming ones follow pymavlink's replay rules with one state for all peers. Calling it again
+        changes the key (a key change: streams seen under the old key start afresh).
+        """
+        key = _check_key(bytes(key), "setup_signing")
+        if not 0 <= link_id <= 255:
+            raise ValueError(f"bad signing link id {link_id}")
+        allow = allow_unsigned or (lambda _msg_id: False)
+        rx = mav.MAVLinkSigning()
+        rx.secret_key = key
+        rx.link_id = link_id
+        rx.sign_outgoing = False
+        rx.allow_unsigned_callback = lambda _mav, msg_id: bool(allow(msg_id))
+        rx.timestamp = signing_timestamp()
+        if self._rx_signing is not None:
+            rx.timestamp = max(rx.timestamp, self._rx_signing.timestamp)
+        with self._send_lock:
+            sig = self.encoder.signing
+            sig.secret_key = key
+            sig.link_id = link_id
+            sig.sign_outgoing = True
+            sig.timestamp = max(sig.timestamp, rx.timestamp)
+            self.signing_key = key
+            self._rx_signing = rx
+            for parser in list(self._parsers.values()):
+                parser.signing = rx
+
+    @property
+    def signing(self) -> bool:
+        return self.signing_key is not None
 
     # ----- sending --------------------------------------------------------------------------------
     @property
@@ -226,6 +438,9 @@ class Endpoint:
 
     def pack(self, msg: Message) -> bytes:
         with self._send_lock:
+            if self._rx_signing is not None:  # never behind the clock, nor behind what we have accepted
+                sig = self.encoder.signing
+                sig.timestamp = max(sig.timestamp, signing_timestamp(), self._rx_signing.timestamp)
             buf = msg.pack(self.encoder)
             self.encoder.seq = (self.encoder.seq + 1) % 256
             return buf
@@ -249,8 +464,10 @@ class Endpoint:
     def _parser(self, addr: Address) -> mav.MAVLink:
         p = self._parsers.get(addr)
         if p is None:
-            p = mav.MAVLink(None, srcSystem=self.system_id, srcComponent=self.component_id)
+            p = _Parser(None, srcSystem=self.system_id, srcComponent=self.component_id)
             p.robust_parsing = True
+            if self._rx_signing is not None:
+                p.signing = self._rx_signing
             if len(self._parsers) > 4 * self.max_peers:
                 self._parsers.clear()
             self._parsers[addr] = p
@@ -282,14 +499,20 @@ class Endpoint:
                 msgs = parser.parse_buffer(data) or []
             except Exception:  # pymavlink raises MAVError and others on malformed input
                 self.stats.rx_bad += 1
+                parser.refusals.clear()
                 continue
+            if parser.refusals:
+                self._refused(parser, addr)
             valid = False
             for m in msgs:
                 if m.get_type() == "BAD_DATA":
-                    self.stats.rx_bad += 1
+                    if getattr(m, "reason", "") != "Invalid signature":  # those are counted as refusals
+                        self.stats.rx_bad += 1
                     continue
                 valid = True
                 self.stats.rx_messages += 1
+                if m.get_signed():
+                    self.stats.rx_signed += 1
                 raw = bytes(m.get_msgbuf())
                 if self.tlog is not None:
                     self.tlog.write(raw)
@@ -299,6 +522,22 @@ class Endpoint:
                     self.learned.pop(next(iter(self.learned)))
                 self.learned[addr] = now
         return out
+
+    def _refused(self, parser: _Parser, addr: Address) -> None:
+        stats = self.stats
+        for kind, msg_id, sysid, compid in parser.refusals:
+            if kind == "unsigned":
+                stats.rx_unsigned_refused += 1
+            elif kind == "bad_signature":
+                stats.rx_bad_signature += 1
+            else:
+                stats.rx_replay += 1
+            if self.on_refused is not None:
+                try:
+                    self.on_refused(Refusal(kind, msg_id, sysid, compid, addr))
+                except Exception:  # noqa: BLE001 - a reporting failure never stops the reader
+                    pass
+        parser.refusals.clear()
 
     def close(self) -> None:
         self.closed = True
