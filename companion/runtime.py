@@ -93,6 +93,9 @@ class CompanionConfig:
     max_depth_m: float = 100.0
     max_range_m: float = 5000.0
     stream_stale_s: float = 1.0
+    signing_key_file: str | None = None  # [signing]: the key's file, or
+    signing_passphrase_env: str | None = None  # the variable holding a passphrase (never the key itself)
+    sign_vehicle_link: bool = False
 
 
 def load_companion_config(path: str | Path | None = None, **overrides: Any) -> CompanionConfig:
@@ -165,6 +168,13 @@ def load_companion_config(path: str | Path | None = None, **overrides: Any) -> C
     mi.done()
     if mission_kw["min_depth_m"] >= mission_kw["max_depth_m"]:
         raise ConfigError(src, "mission.min_depth_m", "must be below max_depth_m")
+    sg = root.section("signing", optional=True)
+    signing_kw = dict(signing_key_file=sg.string("key_file", "") or None,
+                      signing_passphrase_env=sg.string("passphrase_env", "") or None,
+                      sign_vehicle_link=sg.boolean("sign_vehicle_link", False))
+    sg.done()
+    if signing_kw["signing_key_file"] and signing_kw["signing_passphrase_env"]:
+        raise ConfigError(src, "signing", "key_file and passphrase_env: give one of them")
     st = root.section("storage")
     state_dir = st.string("state_dir") or None
     log_dir = st.string("log_dir") or None
@@ -172,7 +182,7 @@ def load_companion_config(path: str | Path | None = None, **overrides: Any) -> C
     root.done()
     cfg = CompanionConfig(v_addr, v_sys, v_comp, bind, sysid, compid, source, rate, retries, cmd_timeout,
                           transport, refresh, dither, can, timeout, frac, False, gcs, state_dir, log_dir,
-                          **mission_kw)
+                          **mission_kw, **signing_kw)
     return replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
 
 
@@ -256,6 +266,12 @@ class Companion:
         self.tlog = mavlink.TlogWriter(tlog_path) if tlog_path is not None else None
         self.ep = Endpoint(cfg.bind, [cfg.vehicle_address], cfg.system_id, cfg.component_id, learn_peers=False)
         self.ep.tlog = self.tlog
+        # MAVLink 2 signing (docs/reliability.md): the GCS link when a key is configured, the vehicle
+        # link too with sign_vehicle_link. The key stays in memory, never in the state dir.
+        self.signing_key = mavlink.resolve_signing_key(cfg.signing_key_file, cfg.signing_passphrase_env)
+        if self.signing_key is not None and cfg.sign_vehicle_link:
+            self.ep.setup_signing(self.signing_key, link_id=1,
+                                  allow_unsigned=mavlink.VEHICLE_UNSIGNED_OK.__contains__)
         self._t0 = time.monotonic()
         self.vehicle = (cfg.vehicle_system_id, cfg.vehicle_component_id)
         self.full_scale = full_scale
@@ -901,14 +917,17 @@ class Companion:
             self.ep.send(msg)
             if gcs is not None:
                 gcs.send(msg)
+        if gcs is not None and np.all(np.isfinite(out.reference)):
+            gcs.send(position_target_message(gcs.ep, t_ms, out.reference))
+        item = gcs.missions.current if gcs is not None and self.mode == MODE_AUTO else -1
+        res = out.result
+        record = tick_record(gcs.ep if gcs is not None else self.ep, sample.t, out.phase, item, self.mode,
+                             sample.x, out.reference, self.output.applied(out.tau), out.d_hat, solve_ms,
+                             res.iterations if res is not None else 0, res.status if res is not None else "none")
         if gcs is not None:
-            if np.all(np.isfinite(out.reference)):
-                gcs.send(position_target_message(gcs.ep, t_ms, out.reference))
-            item = gcs.missions.current if self.mode == MODE_AUTO else -1
-            res = out.result
-            gcs.send(tick_record(gcs.ep, sample.t, out.phase, item, self.mode, sample.x, out.reference,
-                                 self.output.applied(out.tau), out.d_hat, solve_ms,
-                                 res.iterations if res is not None else 0, res.status if res is not None else "none"))
+            gcs.send(record)
+        elif self.tlog is not None:
+            self.tlog.write(self.ep.pack(record))  # no ground station: the record still goes in the log
 
     def _fallback(self) -> np.ndarray:
         """The shifted previous plan: its next input at each tick without a fresh solve."""
