@@ -173,7 +173,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         summary_path=args.summary, can_interface=args.can_interface, can_channel=args.can_channel,
         state_source=args.state_source, max_wall_s=args.max_wall, quiet=args.quiet,
         dither=False if args.no_dither else None, tlog_path=args.tlog, gcs=args.gcs, gcs_bind=args.gcs_bind,
-        state_dir=args.state_dir, no_gcs=args.no_gcs,
+        state_dir=args.state_dir, no_gcs=args.no_gcs, signing_key=args.signing_key,
+        signing_passphrase_env=args.signing_passphrase_env, sign_vehicle_link=args.sign_vehicle_link or None,
     )
     if args.json:
         print(json.dumps(summary, indent=1))
@@ -316,6 +317,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="send to this ground station (repeatable; default [gcs] peers, 127.0.0.1:14550)")
     p.add_argument("--gcs-bind", metavar="HOST:PORT", help="local address of the ground-station link")
     p.add_argument("--no-gcs", action="store_true", help="no ground-station link")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing with the 32-byte key in FILE (chmod 600; overrides [signing])")
+    p.add_argument("--signing-passphrase-env", metavar="VAR",
+                   help="MAVLink 2 signing with the key MAVProxy derives from the passphrase in $VAR")
+    p.add_argument("--sign-vehicle-link", action="store_true",
+                   help="sign the vehicle link too (the vehicle needs the same key)")
     p.add_argument("--state-dir", help="save parameters and the mission here (default [storage] state_dir)")
     p.add_argument("--transport", help="rc_override, manual_control, can_array or can_raw")
     p.add_argument("--state-source", choices=["odometry", "local_position"], help="override the state source")

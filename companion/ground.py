@@ -66,6 +66,10 @@ YAW_IGNORE = 1 << 10
 YAW_RATE_IGNORE = 1 << 11
 LOCAL_OFFSET_NED = 7
 
+#: Refused (unsigned, badly signed, replayed) messages are reported at most this often [s].
+REFUSAL_REPORT_S = 5.0
+REFUSAL_WORDS = {"unsigned": "unsigned", "bad_signature": "badly signed", "replay": "replayed"}
+
 CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
                 | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
@@ -156,6 +160,11 @@ class GroundCounters:
     setpoints: int = 0
     setpoints_refused: int = 0
     relayed: int = 0
+    unsigned_refused: int = 0  # signing on: no signature, and not on the read-only list
+    bad_signature_refused: int = 0
+    replay_refused: int = 0
+    setup_signing_refused: int = 0
+    key_changes: int = 0
 
 
 class GroundLink:
@@ -175,6 +184,11 @@ class GroundLink:
         self._relay_period = 1.0 / cfg.relay_rate_hz if cfg.relay_rate_hz > 0 else math.inf
         self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="gcs-cmd")
         self._gcs_seen: dict[tuple[int, int], float] = {}
+        self._refused: dict[tuple[str, int, int], int] = {}  # (kind, system, component) -> since the last report
+        self._refused_reported = -math.inf
+        if comp.signing_key is not None:
+            self.ep.setup_signing(comp.signing_key, link_id=0, allow_unsigned=mavlink.GCS_UNSIGNED_OK.__contains__)
+        self.ep.on_refused = self._on_refused
 
     def close(self) -> None:
         self._worker.shutdown(wait=False, cancel_futures=True)
@@ -240,6 +254,62 @@ class GroundLink:
             self.missions.service()
         except Exception as exc:  # noqa: BLE001
             self.comp._note(f"mission service: {exc!r}")
+        if self._refused and time.monotonic() - self._refused_reported >= REFUSAL_REPORT_S:
+            self._report_refusals()
+
+    # ----- signing -------------------------------------------------------------------------------
+    def _on_refused(self, ref: mavlink.Refusal) -> None:
+        """A packet the link refused (called by the endpoint while polling): count it, report it."""
+        c = self.counters
+        if ref.kind == "unsigned":
+            c.unsigned_refused += 1
+        elif ref.kind == "bad_signature":
+            c.bad_signature_refused += 1
+        else:
+            c.replay_refused += 1
+        key = (ref.kind, ref.src_system, ref.src_component)
+        self._refused[key] = self._refused.get(key, 0) + 1
+        if time.monotonic() - self._refused_reported >= REFUSAL_REPORT_S:
+            self._report_refusals()
+
+    def _report_refusals(self) -> None:
+        """One STATUSTEXT per (kind, sender) refused since the last report (three at most, then a total)."""
+        self._refused_reported = time.monotonic()
+        pending = sorted(self._refused.items(), key=lambda kv: -kv[1])
+        self._refused.clear()
+        window = f"{REFUSAL_REPORT_S:g}"
+        for (kind, sysid, compid), n in pending[:3]:
+            text = (f"refused {n} {REFUSAL_WORDS[kind]} message{'s' if n != 1 else ''} from {sysid}/{compid} "
+                    f"in the last {window} s")
+            self.comp._note(text)
+            self.statustext(text, mav.MAV_SEVERITY_WARNING)
+        if len(pending) > 3:
+            rest = sum(n for _, n in pending[3:])
+            text = f"refused {rest} more messages from {len(pending) - 3} other senders in the last {window} s"
+            self.comp._note(text)
+            self.statustext(text, mav.MAV_SEVERITY_WARNING)
+
+    def on_setup_signing(self, rx: Received) -> None:
+        """SETUP_SIGNING (256): a key change, taken only signed with the current key. With no key
+        configured it is refused: the network never sets our first key (nor turns signing off)."""
+        msg = rx.msg
+        comp = self.comp
+        new = bytes(bytearray(msg.secret_key))
+        why = None
+        if not self.ep.signing:
+            why = "no signing key configured here; set [signing] key_file"
+        elif not msg.get_signed():
+            why = "not signed with the current key"
+        elif len(new) != 32 or not any(new):
+            why = "signing cannot be turned off over MAVLink"
+        if why is not None:
+            self.counters.setup_signing_refused += 1
+            comp.statustext_limited(f"SETUP_SIGNING refused: {why}", mav.MAV_SEVERITY_WARNING)
+            return
+        self.ep.setup_signing(new, link_id=0, allow_unsigned=mavlink.GCS_UNSIGNED_OK.__contains__,
+                              initial_timestamp=int(msg.initial_timestamp))
+        self.counters.key_changes += 1
+        comp.statustext("signing key changed (kept in memory until restart)", mav.MAV_SEVERITY_NOTICE)
 
     def on_message(self, rx: Received) -> None:
         msg = rx.msg
@@ -268,6 +338,9 @@ class GroundLink:
         elif kind in ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT"):
             if msg.target_system == self.ep.system_id and msg.target_component in (0, self.ep.component_id):
                 self.on_setpoint(rx)
+        elif kind == "SETUP_SIGNING":
+            if msg.target_system in (0, self.ep.system_id) and msg.target_component in (0, self.ep.component_id):
+                self.on_setup_signing(rx)
         elif kind == "FILE_TRANSFER_PROTOCOL":
             if msg.target_system == self.ep.system_id and msg.target_component in (0, self.ep.component_id):
                 self.ftp_nak(rx)

@@ -45,6 +45,9 @@ def run_companion(
     gcs_bind: str | None = None,
     state_dir: str | None = None,
     no_gcs: bool = False,
+    signing_key: str | None = None,
+    signing_passphrase_env: str | None = None,
+    sign_vehicle_link: bool | None = None,
 ) -> dict[str, Any]:
     """Fly ``mission`` with ``model`` against the vehicle; returns the run's summary.
 
@@ -70,7 +73,10 @@ def run_companion(
     mission_file = (sorted(missions).index(Path(chosen).stem) + 1) if chosen is not None and not start else 0
     cfg = load_companion_config(config, transport=transport, lockstep=lockstep or None,
                                 vehicle_address=parse_address(vehicle) if vehicle else None,
-                                state_source=state_source, dither=dither, state_dir=state_dir)
+                                state_source=state_source, dither=dither, state_dir=state_dir,
+                                sign_vehicle_link=sign_vehicle_link)
+    if signing_key or signing_passphrase_env:  # the command line's key replaces the config's
+        cfg = replace(cfg, signing_key_file=signing_key or None, signing_passphrase_env=signing_passphrase_env or None)
     if gcs is not None or gcs_bind is not None or no_gcs:
         g = cfg.gcs
         g = replace(g, enabled=g.enabled and not no_gcs,

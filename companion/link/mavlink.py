@@ -395,14 +395,15 @@ class Endpoint:
         self.on_refused: Callable[[Refusal], None] | None = None
 
     # ----- signing --------------------------------------------------------------------------------
-    def setup_signing(self, key: bytes, link_id: int = 0,
-                      allow_unsigned: Callable[[int], bool] | None = None) -> None:
+    def setup_signing(self, key: bytes, link_id: int = 0, allow_unsigned: Callable[[int], bool] | None = None,
+                      initial_timestamp: int | None = None) -> None:
         """Sign everything sent with ``key`` and verify everything received (MAVLink 2 signing).
 
         ``allow_unsigned(msg_id)``: whether a message without a good signature may still be taken
         (None: none may). Timestamps start at the wall clock; outgoing ones never fall behind it, and
         incoming ones follow pymavlink's replay rules with one state for all peers. Calling it again
-        changes the key (a key change: streams seen under the old key start afresh).
+        changes the key (a key change: streams seen under the old key start afresh);
+        ``initial_timestamp`` (SETUP_SIGNING's) is a floor for our timestamps.
         """
         key = _check_key(bytes(key), "setup_signing")
         if not 0 <= link_id <= 255:
@@ -416,6 +417,8 @@ class Endpoint:
         rx.timestamp = signing_timestamp()
         if self._rx_signing is not None:
             rx.timestamp = max(rx.timestamp, self._rx_signing.timestamp)
+        if initial_timestamp is not None:
+            rx.timestamp = max(rx.timestamp, min(int(initial_timestamp), 2**48 - 1))
         with self._send_lock:
             sig = self.encoder.signing
             sig.secret_key = key
