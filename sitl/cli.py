@@ -19,7 +19,7 @@ import numpy as np
 def _cmd_run(args: argparse.Namespace) -> int:
     from companion.config import load_mission, load_vehicle
     from companion.core.schema import ConfigError
-    from companion.link.mavlink import parse_address
+    from companion.link.mavlink import parse_address, resolve_signing_key
     from sitl.scenario import load_scenario
     from sitl.vehicle import SitlOptions, SitlVehicle
 
@@ -38,6 +38,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             initial[:4] = values
         out = tuple(parse_address(a) for a in args.out)
         gcs = (args.gcs_sysid, args.gcs_sysid_hi or args.gcs_sysid)
+        signing_key = resolve_signing_key(args.signing_key, args.signing_passphrase_env)
     except (ConfigError, ValueError) as exc:
         print(f"sitl: {exc}", file=sys.stderr)
         return 2
@@ -48,7 +49,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         can = CanInput(CanSettings(args.can_interface, args.can_channel, node_id=args.can_node_id),
                        params.full_scale_array)
     opts = SitlOptions(bind=(args.bind, args.port), out=out, system_id=args.sysid, lockstep=args.lockstep,
-                       speedup=args.speedup, initial=initial, log_path=args.log, gcs_sysid=gcs)
+                       speedup=args.speedup, initial=initial, log_path=args.log, gcs_sysid=gcs,
+                       signing_key=signing_key)
     try:
         vehicle = SitlVehicle(params, scenario, opts, can=can)
     except OSError as exc:
@@ -61,11 +63,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     print(json.dumps({"event": "ready", "address": list(vehicle.ep.address), "lockstep": args.lockstep,
-                      "scenario": scenario.name, "speedup": args.speedup}), flush=True)
+                      "scenario": scenario.name, "speedup": args.speedup, "signing": signing_key is not None}),
+          flush=True)
     vehicle.run(until_s=args.until)
     print(json.dumps({"event": "stopped", "sim_time_s": vehicle.t, "commands": vehicle.commands,
                       "first_command_wall": vehicle.first_command_wall,
-                      "rx_bad": vehicle.ep.stats.rx_bad, "ignored": vehicle.rx_ignored}), flush=True)
+                      "rx_bad": vehicle.ep.stats.rx_bad, "ignored": vehicle.rx_ignored,
+                      "rx_unsigned_refused": vehicle.ep.stats.rx_unsigned_refused,
+                      "rx_bad_signature": vehicle.ep.stats.rx_bad_signature,
+                      "rx_replay": vehicle.ep.stats.rx_replay}), flush=True)
     return 0
 
 
@@ -92,6 +98,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="also take thrust from DroneCAN on this python-can interface")
     run.add_argument("--can-channel", default="can0")
     run.add_argument("--can-node-id", type=int, default=10)
+    run.add_argument("--signing-key", metavar="FILE",
+                     help="MAVLink 2 signing with the 32-byte key in FILE (chmod 600): commands must be signed")
+    run.add_argument("--signing-passphrase-env", metavar="VAR",
+                     help="MAVLink 2 signing with the key MAVProxy derives from the passphrase in $VAR")
     run.set_defaults(func=_cmd_run)
     return ap
 

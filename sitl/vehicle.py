@@ -97,6 +97,8 @@ class SitlOptions:
     rc_override_time_s: RC_OVERRIDE_TIME: a demand older than this falls back to neutral [s].
     origin: the local frame's geodetic origin (lat, lon [deg], alt AMSL [m]): GPS_GLOBAL_ORIGIN, and
         GLOBAL_POSITION_INT from the local position.
+    signing_key: MAVLink 2 signing (32 bytes): everything sent is signed, and only the read-only
+        messages (mavlink.VEHICLE_INBOUND_UNSIGNED_OK) are taken unsigned; None: no signing.
     """
 
     bind: Address = ("127.0.0.1", 14560)
@@ -112,6 +114,7 @@ class SitlOptions:
     rc_override_time_s: float = 3.0
     rates: dict[str, float] = field(default_factory=dict)
     origin: tuple[float, float, float] = (43.0900, 5.9200, 0.0)  # Toulon roadstead, sea level
+    signing_key: bytes | None = field(default=None, repr=False)
 
 
 class SitlVehicle:
@@ -125,6 +128,8 @@ class SitlVehicle:
         x0 = np.zeros(8) if options.initial is None else np.asarray(options.initial, dtype=float)
         self.plant = Plant(params, scenario.make_disturbance(), scenario.faults, x0=x0)
         self.ep = Endpoint(options.bind, options.out, options.system_id, options.component_id)
+        if options.signing_key is not None:  # as ArduPilot: commands, thrust and parameters signed
+            self.ep.setup_signing(options.signing_key, allow_unsigned=mavlink.VEHICLE_INBOUND_UNSIGNED_OK.__contains__)
         self.can = can
         self.t_us = 0
         self.armed = False
