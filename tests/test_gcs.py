@@ -41,6 +41,7 @@ def make_companion(state_dir, max_items=500):
     cfg = CompanionConfig(vehicle_address=("127.0.0.1", 9), state_dir=str(state_dir),
                           gcs=GcsConfig(peers=(), max_items=max_items))
     comp = Companion(cfg, ap, params.full_scale_array, missions={"paper": paper})
+    comp.ready = True  # no vehicle here: the protocols alone (a client waits for a ready heartbeat)
     comp.start()
     return comp
 
