@@ -184,7 +184,8 @@ class GroundLink:
         self._relay_period = 1.0 / cfg.relay_rate_hz if cfg.relay_rate_hz > 0 else math.inf
         self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="gcs-cmd")
         self._gcs_seen: dict[tuple[int, int], float] = {}
-        self._refused: dict[tuple[str, int, int], int] = {}  # (kind, system, component) -> since the last report
+        # (kind, system, component) -> {message id: count} since the last report
+        self._refused: dict[tuple[str, int, int], dict[int, int]] = {}
         self._refused_reported = -math.inf
         if comp.signing_key is not None:
             self.ep.setup_signing(comp.signing_key, link_id=0, allow_unsigned=mavlink.GCS_UNSIGNED_OK.__contains__)
@@ -267,24 +268,26 @@ class GroundLink:
             c.bad_signature_refused += 1
         else:
             c.replay_refused += 1
-        key = (ref.kind, ref.src_system, ref.src_component)
-        self._refused[key] = self._refused.get(key, 0) + 1
+        ids = self._refused.setdefault((ref.kind, ref.src_system, ref.src_component), {})
+        ids[ref.msg_id] = ids.get(ref.msg_id, 0) + 1
         if time.monotonic() - self._refused_reported >= REFUSAL_REPORT_S:
             self._report_refusals()
 
     def _report_refusals(self) -> None:
-        """One STATUSTEXT per (kind, sender) refused since the last report (three at most, then a total)."""
+        """One STATUSTEXT per (kind, sender) refused since the last report (three at most, then a total),
+        naming the messages: ``refused 3 unsigned messages from 255/190 in the last 5 s: PARAM_SET``."""
         self._refused_reported = time.monotonic()
-        pending = sorted(self._refused.items(), key=lambda kv: -kv[1])
+        pending = sorted(((key, sum(ids.values()), ids) for key, ids in self._refused.items()), key=lambda e: -e[1])
         self._refused.clear()
         window = f"{REFUSAL_REPORT_S:g}"
-        for (kind, sysid, compid), n in pending[:3]:
+        for (kind, sysid, compid), n, ids in pending[:3]:
+            names = ", ".join(_msg_name(i) for i in sorted(ids, key=lambda i: -ids[i])[:3])
             text = (f"refused {n} {REFUSAL_WORDS[kind]} message{'s' if n != 1 else ''} from {sysid}/{compid} "
-                    f"in the last {window} s")
+                    f"in the last {window} s: {names}" + (", ..." if len(ids) > 3 else ""))
             self.comp._note(text)
             self.statustext(text, mav.MAV_SEVERITY_WARNING)
         if len(pending) > 3:
-            rest = sum(n for _, n in pending[3:])
+            rest = sum(n for _, n, _ in pending[3:])
             text = f"refused {rest} more messages from {len(pending) - 3} other senders in the last {window} s"
             self.comp._note(text)
             self.statustext(text, mav.MAV_SEVERITY_WARNING)
@@ -439,6 +442,11 @@ class GroundLink:
             comp.statustext_limited(f"setpoint refused: {exc}", mav.MAV_SEVERITY_WARNING)
             return
         comp.queue_setpoint(sp)
+
+
+def _msg_name(msg_id: int) -> str:
+    cls = mav.mavlink_map.get(msg_id)
+    return cls.msgname if cls is not None else f"#{msg_id}"
 
 
 def position_target_message(ep: Endpoint, time_boot_ms: int, ref: np.ndarray):

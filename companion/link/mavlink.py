@@ -258,9 +258,11 @@ def load_signing_key(path: str | os.PathLike) -> bytes:
     text = data.strip()
     if len(text) == 64:
         try:
-            return _check_key(bytes.fromhex(text.decode("ascii")), f"signing key file {p}")
+            key = bytes.fromhex(text.decode("ascii"))
         except (UnicodeDecodeError, ValueError):
-            pass
+            key = None
+        if key is not None:
+            return _check_key(key, f"signing key file {p}")
     raise SigningError(f"signing key file {p}: expected exactly 32 raw bytes or 64 hex digits, got "
                        f"{len(data)} bytes")
 
