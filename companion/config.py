@@ -28,6 +28,12 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(str(path), "<file>", "file not found") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(path), "<file>", f"not valid TOML: {exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(str(path), "<file>", f"not valid TOML (not UTF-8 text): {exc}") from None
+    except RecursionError:
+        raise ConfigError(str(path), "<file>", "not valid TOML: nested too deeply") from None
+    except OSError as exc:  # a directory, no permission, an I/O error
+        raise ConfigError(str(path), "<file>", f"cannot read it: {exc.strerror or exc}") from None
 
 
 def load_vehicle(path: str | Path | None = None) -> VehicleParams:
