@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import tempfile
 from dataclasses import dataclass
@@ -88,6 +89,10 @@ def load_model(path: str | Path) -> ModelFile:
         raise ModelFileError(path, "file not found") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ModelFileError(path, f"not a valid model file (JSON): {exc}") from exc
+    except RecursionError:
+        raise ModelFileError(path, "not a valid model file (JSON): nested too deeply") from None
+    except OSError as exc:  # a directory, no permission, an I/O error
+        raise ModelFileError(path, f"cannot read it: {exc.strerror or exc}") from None
     return model_from_dict(data, path)
 
 
@@ -108,12 +113,17 @@ def model_from_dict(data: Any, path: str | Path = "<model>") -> ModelFile:
     if _checksum(weights) != data["sha256"]:
         raise ModelFileError(path, "checksum mismatch: the weights are corrupt or were edited")
     T = data["T"]
-    if isinstance(T, bool) or not isinstance(T, (int, float)) or not T > 0:
-        raise ModelFileError(path, f"T must be a positive number, got {T!r}")
+    if isinstance(T, bool) or not isinstance(T, (int, float)) or not 0 < T < math.inf:
+        raise ModelFileError(path, f"T must be a positive finite number, got {T!r}")
+    hidden = data["hidden"]
+    if isinstance(hidden, bool) or not isinstance(hidden, int):
+        raise ModelFileError(path, f"hidden must be an integer, got {hidden!r}")
+    if not isinstance(data["name"], str) or not isinstance(data["meta"], dict):
+        raise ModelFileError(path, "name must be a string and meta an object")
     try:
         arrays = {k: np.asarray(weights[k], dtype=float) for k in WEIGHT_KEYS}
         model = NeuralDTModel(T=float(T), **arrays)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise ModelFileError(path, f"bad weights: {exc}") from exc
     if model.hidden != data["hidden"]:
         raise ModelFileError(path, f"hidden = {data['hidden']} but the weights have {model.hidden} neurons")
