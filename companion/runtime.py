@@ -36,6 +36,7 @@ from companion.config import CONFIG_DIR, read_toml
 from companion.core.autopilot import Autopilot
 from companion.core.mission import Mission
 from companion.core.plan import MissionItem, Origin, PlanError, PlanLimits, check_item, compile_items
+from companion.core.qp import available_backends
 from companion.core.references import SetpointSpec, StreamSpec, TrajectoryStream
 from companion.core.schema import ConfigError, Section
 from companion.ground import (
@@ -54,7 +55,7 @@ from companion.link import mavlink
 from companion.link.can import CanSettings
 from companion.link.mavlink import Address, Endpoint, Received, mav, parse_address
 from companion.link.output import OUTPUTS, Output, make_output
-from companion.link.telemetry import tick_record
+from companion.link.telemetry import phase_event_text, tick_record
 from companion.persist import atomic_write_json, load_json
 from companion.tuning import Tunables, apply, make_table
 
@@ -237,6 +238,18 @@ class Counters:
     failsafe_events: int = 0
     mode_switches: int = 0
     ignored: int = 0
+    vehicle_restarts: int = 0
+    solver_failures: int = 0
+    safe_mode_events: int = 0
+
+#: A vehicle clock that jumps back by more than this, to near zero, is a vehicle that restarted [s].
+RESTART_JUMP_S = 2.0
+RESTART_NEAR_ZERO_S = 30.0
+#: Consecutive ticks without a usable solve before the QP backend is swapped, then before safe mode.
+SOLVER_SWAP_AFTER = 3
+SOLVER_SAFE_AFTER = 6
+#: In safe mode, a solve is tried again every this many ticks (a success ends it).
+SAFE_RETRY_TICKS = 5
 
 
 class Companion:
@@ -307,6 +320,11 @@ class Companion:
         self._plan_age = 0
         self.failsafe: str | None = None
         self.ready = False  # the vehicle found and its streams requested
+        self._clock_reset = threading.Event()
+        self._vehicle_clock = -math.inf  # the latest time any of the vehicle's timed messages carried
+        self._bad_ticks = 0  # consecutive ticks without a usable solve
+        self.safe_mode: str | None = None
+        self._backend_swapped = False
         # ----- what the ground station controls ---------------------------------------------------
         self.mode = MODE_MANUAL
         self._has_plan = False  # the autopilot has a mission or hold to fly in the current mode
@@ -318,6 +336,7 @@ class Companion:
         self._stream_t0 = 0.0
         self._stream_last_t = -math.inf
         self._limited: dict[str, float] = {}
+        self._item_offset = 0  # a config mission resumed at a phase: its phases count from there
         self.config_missions = dict(sorted((missions or {}).items()))
         self.tunables = Tunables(
             nmpc=autopilot.settings,
@@ -375,6 +394,47 @@ class Companion:
         if path is not None:
             atomic_write_json(path, {"items": [asdict(it) for it in items], "current": current})
 
+    def _save_flight(self) -> None:
+        """What we were doing (mode, whether flying, the item in progress), for a restart to resume."""
+        path = self._state_path("flight.json")
+        if path is None or self.exit_on_complete:
+            return
+        current = self.gcs.missions.current if self.gcs is not None else 0
+        flying = self.mode in FLYING_MODES and self._has_plan and self.mission_state != mav.MISSION_STATE_COMPLETE
+        try:
+            atomic_write_json(path, {"mode": self.mode, "flying": bool(flying), "current": current,
+                                     "mission_file": self.tunables.mission_file})
+        except (OSError, ValueError) as exc:
+            self._note(f"could not save the flight state: {exc}")
+
+    def _resume(self) -> None:
+        """After a restart: pick up a mission that was being flown (the vehicle still armed)."""
+        path = self._state_path("flight.json")
+        saved = load_json(path) if path is not None else None
+        if not isinstance(saved, dict) or not saved.get("flying"):
+            return
+        current = int(saved.get("current", 0)) if isinstance(saved.get("current"), int) else 0
+        end = time.monotonic() + 3.0
+        while self.vehicle_heartbeat is None and time.monotonic() < end and not self._stop.is_set():
+            time.sleep(0.05)  # the vehicle's armed state comes with its heartbeat
+        if saved.get("mode") != MODE_AUTO:
+            if self.vehicle_armed:
+                self._set_mode(MODE_POSHOLD, None)
+                self.statustext("restarted while flying: holding position", mav.MAV_SEVERITY_WARNING)
+            return
+        if self.gcs is not None and current >= 1:
+            self.gcs.missions.current = current
+        if not self.vehicle_armed:
+            self.statustext(f"restarted: mission was at item {current}; arm and AUTO resume it",
+                            mav.MAV_SEVERITY_WARNING)
+            return
+        mission, why = self._auto_mission(max(1, current))
+        if mission is None:
+            self.statustext(f"restarted: cannot resume the mission: {why}", mav.MAV_SEVERITY_ERROR)
+            return
+        self._set_mode(MODE_AUTO, mission)
+        self.statustext(f"restarted: mission resumed at item {max(1, current)}", mav.MAV_SEVERITY_WARNING)
+
     # ----- threads ---------------------------------------------------------------------------------
     def start(self) -> None:
         targets = [(self._reader, "mavlink-reader"), (self._heartbeat, "heartbeat")]
@@ -421,6 +481,14 @@ class Companion:
             self.counters.ignored += 1
             return  # state and status only from the vehicle (ground stations use the GCS link)
         self.vehicle_seen = rx.rx_time  # any message: no need to wait for the next 1 Hz heartbeat
+        if kind != "STATUSTEXT":
+            t_msg = self._vehicle_time(msg)
+            if t_msg is not None:  # any timed message tells a vehicle that restarted (its clock back near 0)
+                if t_msg < self._vehicle_clock - RESTART_JUMP_S and t_msg < RESTART_NEAR_ZERO_S:
+                    self._vehicle_clock = t_msg
+                    self._vehicle_restarted(t_msg)
+                else:
+                    self._vehicle_clock = max(self._vehicle_clock, t_msg)
         if self.gcs is not None:
             self.gcs.relay(rx)
         if kind == "HEARTBEAT":
@@ -469,6 +537,35 @@ class Companion:
                 self._last_state = sample
                 self.counters.samples += 1
             self._new_state.set()
+
+    @staticmethod
+    def _vehicle_time(msg) -> float | None:
+        t_us = getattr(msg, "time_usec", None)
+        if isinstance(t_us, int) and t_us > 0:
+            return t_us * 1e-6
+        t_ms = getattr(msg, "time_boot_ms", None)
+        if isinstance(t_ms, int) and t_ms > 0:
+            return t_ms * 1e-3
+        return None
+
+    def _vehicle_restarted(self, t_new: float) -> None:
+        """The vehicle's clock went back to near zero: it restarted (a SITL restart, an autopilot reboot).
+
+        Its streams are set up again, the controller goes idle (MANUAL) and the mission keeps its
+        progress: AUTO, once re-armed, resumes it from the current item."""
+        self.counters.vehicle_restarts += 1
+        with self._lock:
+            last = self._last_sample_t
+            self._last_sample_t = -math.inf
+            self._last_state = None
+            self._latest = None
+        self.vehicle_armed = False
+        self._clock_reset.set()
+        self.statustext(f"vehicle restarted (clock {last:.1f} s -> {t_new:.1f} s): MANUAL; AUTO resumes "
+                        f"the mission", mav.MAV_SEVERITY_CRITICAL)
+        if self.mode != MODE_MANUAL:
+            self._set_mode(MODE_MANUAL, None)
+        threading.Thread(target=self.request_streams, name="restreams", daemon=True).start()
 
     def _flag_bad(self, why: str) -> None:
         with self._lock:
@@ -569,11 +666,18 @@ class Companion:
     def _auto_mission(self, first: int) -> tuple[Mission | None, str]:
         """The mission AUTO flies (MIS_FILE), from item ``first``; or None and why not."""
         choice = self.tunables.mission_file
+        self._item_offset = 0
         if choice > 0:
             names = list(self.config_missions)
             if choice > len(names):
                 return None, f"MIS_FILE {choice}: no such mission"
-            return self.config_missions[names[choice - 1]], ""
+            mission = self.config_missions[names[choice - 1]]
+            if not 1 <= first <= len(mission.phases):
+                return None, f"{mission.name} has phases 1..{len(mission.phases)}, not {first}"
+            self._item_offset = first - 1
+            if first > 1:  # resume at a phase: no station-keeping first
+                mission = replace(mission, phases=mission.phases[first - 1:], hold_s=0.0)
+            return mission, ""
         items = self.gcs.missions.items if self.gcs is not None else []
         if len(items) < 2:
             return None, "no mission: upload one (or set MIS_FILE to a config mission)"
@@ -632,6 +736,12 @@ class Companion:
         res = self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
         if res == mav.MAV_RESULT_ACCEPTED:
             self.vehicle_armed = False
+            self._has_plan = self._has_plan and self.mode != MODE_MANUAL
+            path = self._state_path("flight.json")
+            if path is not None:  # disarmed by the operator: nothing to resume after a restart
+                atomic_write_json(path, {"mode": self.mode, "flying": False,
+                                         "current": self.gcs.missions.current if self.gcs else 0,
+                                         "mission_file": self.tunables.mission_file})
         return mav.MAV_RESULT_FAILED if res is None else res
 
     def check_item(self, item: MissionItem) -> None:
@@ -697,6 +807,7 @@ class Companion:
         self._flying_items = False
         if mode == MODE_MANUAL:
             self._has_plan = False
+            self._save_flight()
             return
         if mode == MODE_AUTO and mission is not None:
             self.ap.set_mission(mission)
@@ -708,6 +819,7 @@ class Companion:
         else:
             self.ap.set_mission(self._hold("poshold" if mode == MODE_POSHOLD else "guided", x[:3]))
         self._has_plan = True
+        self._save_flight()
         self.send_mission_current()
 
     def _guided(self, sample: StateSample) -> None:
@@ -742,6 +854,7 @@ class Companion:
         self.statustext("mission failed: holding position" if failed else "mission complete: holding position",
                         mav.MAV_SEVERITY_WARNING if failed else mav.MAV_SEVERITY_NOTICE)
         self.ap.set_mission(self._hold("hold", sample.x[:3]))
+        self._save_flight()
         self.send_mission_current()
 
     # ----- the control loop ------------------------------------------------------------------------------
@@ -760,6 +873,8 @@ class Companion:
                 return False
             self.request_streams()
             self.ready = True
+            if not start:
+                self._resume()
             if start:
                 if not self.arm_and_manual():
                     return False
@@ -818,6 +933,11 @@ class Companion:
                     last_sent = now
                 continue
             last_good = now
+            if self._clock_reset.is_set():  # the vehicle restarted: its clock starts again
+                self._clock_reset.clear()
+                t_start = last_tick_t = None
+                self._pending = None
+                self.ap.resume()
             if self.failsafe is not None:
                 self.statustext(f"failsafe cleared ({self.failsafe}): control resumed", mav.MAV_SEVERITY_NOTICE)
                 self.failsafe = None
@@ -859,6 +979,10 @@ class Companion:
                 if self._pending is not None and not self._pending.done():
                     command = self._fallback()  # the last solve is still running
                     self.counters.overruns += 1
+                    self._solver_health(False)
+                elif self.safe_mode is not None and self.counters.ticks % SAFE_RETRY_TICKS:
+                    self.counters.ticks += 1
+                    command = np.zeros(4)  # safe mode: neutral; a solve is tried every few ticks
                 else:
                     if self._pending is not None:  # it finished late: its prediction is stale
                         self._pending = None
@@ -866,6 +990,8 @@ class Companion:
                     elif last_tick_t is not None and sample.t - last_tick_t > 1.5 * T:
                         self.ap.resume()  # samples were lost: no stale prediction
                     command, out = self._tick(sample)
+                    if self.safe_mode is not None:
+                        command = np.zeros(4)
                     if out is not None and out.finished:
                         self.completed = not self.ap.runner.failed
                         if self.exit_on_complete:
@@ -891,18 +1017,18 @@ class Companion:
                     gcs.missions.item_reached(ev.item)
                     self.statustext(f"reached item {ev.item} at t={ev.t:.1f}s", mav.MAV_SEVERITY_INFO)
                 continue
-            label = "hold" if ev.index < 0 else f"phase {ev.index + 1} {ev.name}"
-            text = f"{label} {ev.kind} at t={ev.t:.1f}s" + (f": {ev.reason}" if ev.reason else "")
-            self.statustext(text, mav.MAV_SEVERITY_WARNING if ev.kind == "failed" else mav.MAV_SEVERITY_INFO)
+            self.statustext(*phase_event_text(ev.index, ev.name, ev.kind, ev.t, ev.reason))
             if ev.kind == "completed" and ev.index >= 0 and not self._flying_items and gcs is not None \
                     and self.mode == MODE_AUTO:
-                gcs.missions.item_reached(ev.index + 1)  # a config mission: its phases count as items
+                gcs.missions.item_reached(ev.index + 1 + self._item_offset)  # config mission: phases = items
         if gcs is not None and self.mode == MODE_AUTO:
-            item = self.ap.runner.current_item if self._flying_items else self.ap.runner.index + 1
+            item = self.ap.runner.current_item if self._flying_items else \
+                self.ap.runner.index + 1 + self._item_offset
             if item is not None and item != gcs.missions.current and item >= 0:
                 gcs.missions.current = item
                 if self._flying_items:
                     self._save_mission(gcs.missions.items, item)
+                self._save_flight()
                 self.send_mission_current()
         # On the vehicle's clock: to the ground station we and the relayed telemetry are one system.
         t_ms = int(1e3 * sample.t) & 0xFFFFFFFF
@@ -929,6 +1055,32 @@ class Companion:
         elif self.tlog is not None:
             self.tlog.write(self.ep.pack(record))  # no ground station: the record still goes in the log
 
+    def _solver_health(self, ok: bool) -> None:
+        """Count ticks without a usable solve: swap the QP backend after a few, then go to safe mode
+        (neutral thrust, the vehicle is buoyant); a good solve ends it."""
+        if ok:
+            if self._bad_ticks or self.safe_mode is not None:
+                if self.safe_mode is not None:
+                    self.statustext(f"solver recovered ({self.ap.settings.qp_backend}): control resumed",
+                                    mav.MAV_SEVERITY_NOTICE)
+                self.safe_mode = None
+                self._bad_ticks = 0
+            return
+        self._bad_ticks += 1
+        self.counters.solver_failures += 1
+        if self._bad_ticks == SOLVER_SWAP_AFTER and not self._backend_swapped:
+            current = self.ap.settings.qp_backend
+            others = [b for b in available_backends() if b != current and b in ("daqp", "quadprog", "proxqp",
+                                                                                "clarabel", "piqp")]
+            if others:
+                self._backend_swapped = True
+                self.ap.reconfigure(replace(self.ap.settings, qp_backend=others[0]))
+                self.statustext(f"QP backend {current} failing: switched to {others[0]}", mav.MAV_SEVERITY_ERROR)
+        if self._bad_ticks >= SOLVER_SAFE_AFTER and self.safe_mode is None:
+            self.safe_mode = f"{self._bad_ticks} ticks without a usable solve"
+            self.counters.safe_mode_events += 1
+            self.statustext(f"safe mode: {self.safe_mode}: neutral thrust", mav.MAV_SEVERITY_CRITICAL)
+
     def _fallback(self) -> np.ndarray:
         """The shifted previous plan: its next input at each tick without a fresh solve."""
         self.counters.fallbacks += 1
@@ -954,14 +1106,21 @@ class Companion:
                 except concurrent.futures.TimeoutError:
                     self.counters.overruns += 1
                     self._pending = fut
+                    self._solver_health(False)
                     return self._fallback(), None
         except Exception as exc:  # noqa: BLE001 - a failed solve falls back, never stops the loop
             tau = self._fallback()
             self.ap.observer.applied(sample.x, tau)
             self._note(f"tick at t={sample.t:.2f} s failed: {exc!r}; shifted previous plan")
+            self._solver_health(False)
             return tau, None
-        if out.result is not None:
-            self._last_plan, self._plan_age = out.result.plan, 0
+        res = out.result
+        if res is not None:
+            usable = res.iterations == 0 or res.qp_failures < res.iterations and np.all(np.isfinite(res.tau))
+            self._solver_health(bool(usable))
+            if self.safe_mode is not None:
+                return np.zeros(4), out  # still failing: neutral
+            self._last_plan, self._plan_age = res.plan, 0
         self._telemetry(sample, out)
         if self.log is not None and not out.finished:
             self.log(sample, out, self.output.applied(out.tau), 1e3 * (time.monotonic() - sample.rx_time))

@@ -459,6 +459,21 @@ class SitlVehicle:
         self.mode = custom_mode
         return mav.MAV_RESULT_ACCEPTED
 
+    def reboot(self) -> None:
+        """An autopilot reboot (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN 1): the clock starts again at zero,
+        disarmed, in MANUAL, with the default stream rates. The vehicle stays where it is."""
+        rates = dict(DEFAULT_RATES)
+        rates.update(self.opt.rates)
+        self.t_us = 0
+        self.armed = False
+        self.mode = MANUAL
+        self.demand = np.zeros(4)
+        self._demand_q.clear()
+        self.interval_us = {name: (int(round(1e6 / hz)) if hz > 0 else 0) for name, hz in rates.items()}
+        self.next_us = {name: 0 for name in rates}
+        self._rebase = True
+        self.statustext("rebooted", mav.MAV_SEVERITY_CRITICAL)
+
     def _command(self, rx: Received) -> None:
         msg = rx.msg
         if msg.target_component not in (0, self.opt.component_id):
@@ -468,6 +483,10 @@ class SitlVehicle:
         result = mav.MAV_RESULT_UNSUPPORTED
         if not all(math.isfinite(v) for v in p):
             result = mav.MAV_RESULT_DENIED
+        elif cmd == mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN and p[0] == 1.0:
+            self.ep.send(self.ep.encoder.command_ack_encode(cmd, mav.MAV_RESULT_ACCEPTED), rx.addr)
+            self.reboot()
+            return
         elif cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
             if p[0] == 1.0:
                 self.armed = True

@@ -1,0 +1,175 @@
+"""Faults inside and around the companion: a QP backend that raises or answers garbage, a vehicle that
+restarts (its clock resets), and the companion itself killed with SIGKILL mid-mission and restarted."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+from companion.config import CONFIG_DIR, load_controller, load_mission, load_vehicle
+from companion.core import qp
+from companion.core.autopilot import Autopilot
+from companion.ground import GcsConfig
+from companion.link.gcs_client import GcsClient
+from companion.link.mavlink import mav, read_tlog
+from companion.process import start_sitl, stop_process
+from companion.runtime import SOLVER_SAFE_AFTER, Companion, CompanionConfig
+from companion.sim import load_dt_model
+from tests.sitl_helpers import sitl_thread
+from tests.test_companion_sitl import mission_file
+from tests.test_mavproxy import free_udp_port
+
+WAYPOINTS = CONFIG_DIR / "missions" / "harbour.waypoints"
+
+
+def test_qp_backend_that_raises_or_answers_garbage(tmp_path, monkeypatch):
+    """Raising and garbage answers are caught; the tick sends the shifted plan; repeated failure swaps the
+    backend, then goes to safe mode (neutral) with a STATUSTEXT; a good answer ends it."""
+    params = load_vehicle()
+    mission = load_mission(mission_file(tmp_path, hold=2.0, duration=40.0))
+    ctrl = load_controller("nn1")
+    ap = Autopilot(load_dt_model("nn1", params), params, ctrl.nmpc, mission, ctrl.observer_gain, ctrl.observer_bound)
+    fault = {"kind": None}
+    real_daqp, real_qpsolvers = qp._daqp_direct, None
+    import qpsolvers
+
+    real_qpsolvers = qpsolvers.solve_qp
+
+    def faulty(real):
+        def solve(*args, **kwargs):
+            if fault["kind"] == "raise":
+                raise RuntimeError("backend exploded")
+            if fault["kind"] == "garbage":
+                n = args[0].n if hasattr(args[0], "n") else np.shape(args[1])[0]
+                return np.full(n, 1e30)  # wildly outside the bounds
+            return real(*args, **kwargs)
+        return solve
+
+    monkeypatch.setattr(qp, "_daqp_direct", faulty(real_daqp))
+    monkeypatch.setattr(qpsolvers, "solve_qp", faulty(real_qpsolvers))
+    with sitl_thread("nominal", lockstep=True, initial=np.r_[mission.start_position, 0, 0, 0, 0, 0]) as v:
+        comp = Companion(CompanionConfig(vehicle_address=v.ep.address, lockstep=True, gcs=GcsConfig(enabled=False)),
+                         ap, params.full_scale_array)
+        sent = []
+        real_send = comp.output.send
+        comp.output.send = lambda tau: (sent.append(np.array(tau)), real_send(tau))
+        real_tick = comp._tick
+
+        def tick(sample):
+            k = comp.counters.ticks
+            fault["kind"] = "raise" if 5 <= k < 7 else "garbage" if 12 <= k < 12 + 3 * SOLVER_SAFE_AFTER else None
+            return real_tick(sample)
+
+        comp._tick = tick
+        done = comp.run(start=True, max_wall_s=120)
+    texts = [e["text"] for e in comp.events]
+    assert done, texts  # the mission still completes
+    assert any("switched to" in t for t in texts)
+    assert any(t.startswith("safe mode") for t in texts) and any("solver recovered" in t for t in texts)
+    assert comp.counters.safe_mode_events == 1 and comp.counters.solver_failures >= SOLVER_SAFE_AFTER
+    lim = params.thrust_limit_array
+    assert all(np.all(np.isfinite(t)) and np.all(np.abs(t) <= lim + 1e-9) for t in sent)
+
+
+def test_vehicle_restart_is_detected_and_handled(tmp_path):
+    """The vehicle's clock goes back to zero: the companion says so, goes idle (MANUAL), sets the streams
+    up again and keeps the mission: re-armed in AUTO, it flies on."""
+    params = load_vehicle()
+    ctrl = load_controller("nn1")
+    ap = Autopilot(load_dt_model("nn1", params), params, ctrl.nmpc, load_mission("paper"), ctrl.observer_gain,
+                   ctrl.observer_bound)
+    with sitl_thread("nominal", speedup=4.0) as v:
+        comp = Companion(CompanionConfig(vehicle_address=v.ep.address, state_dir=str(tmp_path / "state"),
+                                         gcs=GcsConfig(peers=())), ap, params.full_scale_array)
+        th = threading.Thread(target=lambda: comp.run(start=False, max_wall_s=60), daemon=True)
+        th.start()
+        try:
+            host, port = comp.gcs.ep.address
+            with GcsClient(listen=None, connect=f"{host}:{port}") as gcs:
+                gcs.connect(10)
+                gcs.upload(_local_items())
+                gcs.start()
+                end = time.monotonic() + 20
+                while comp.counters.ticks < 5 and time.monotonic() < end:
+                    time.sleep(0.05)
+                assert comp.mode == 3 and comp.vehicle_armed
+                # reboot the vehicle: a fresh clock, disarmed, default streams (no ODOMETRY)
+                from tests.sitl_helpers import Client
+
+                operator = Client(v.ep.address)
+                ack = operator.command(mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1)
+                operator.close()
+                assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED
+                end = time.monotonic() + 10
+                while comp.counters.vehicle_restarts == 0 and time.monotonic() < end:
+                    time.sleep(0.05)
+                assert comp.counters.vehicle_restarts == 1
+                time.sleep(1.0)
+                assert comp.mode == 19  # idle
+                assert any("vehicle restarted" in e["text"] for e in comp.events)
+                assert v.interval_us.get("ODOMETRY", 0) > 0  # streams set up again
+                ticks = comp.counters.ticks
+                assert gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, 3) == mav.MAV_RESULT_ACCEPTED
+                assert gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+                end = time.monotonic() + 10
+                while comp.counters.ticks < ticks + 5 and time.monotonic() < end:
+                    time.sleep(0.05)
+                assert comp.counters.ticks >= ticks + 5  # flying again, on the new clock
+        finally:
+            comp.stop()
+            th.join(timeout=10)
+
+
+def _local_items():
+    from companion.core.plan import MAV_FRAME_LOCAL_NED, MissionItem
+
+    def item(seq, command=16, x=0.0, y=0.0, z=0.0, p1=0.0):
+        return MissionItem(seq, MAV_FRAME_LOCAL_NED, command, int(seq == 0), 1, p1, 0, 0, 0, x, y, z)
+
+    return [item(0), item(1, x=6.0, z=2.0), item(2, x=6.0, y=6.0, z=2.0), item(3, x=0.0, y=6.0, z=3.0)]
+
+
+def test_sigkill_mid_mission_and_restart_resumes_with_no_item_lost(tmp_path):
+    """SIGKILL the companion mid-mission; restarted with the same state dir it resumes the mission at the
+    item in progress (the vehicle is still armed), and every item is reached."""
+    gcs_port = free_udp_port()
+    sitl, (host, port) = start_sitl(["--scenario", "nominal", "--lockstep"])
+    state = tmp_path / "state"
+    run = [sys.executable, "-m", "companion.cli", "run", "--vehicle", f"{host}:{port}", "--model", "nn1",
+           "--lockstep", "--gcs", f"127.0.0.1:{gcs_port}", "--state-dir", str(state), "--quiet"]
+    comp = comp2 = None
+    reached: list[int] = []
+    try:
+        comp = subprocess.Popen(run + ["--tlog", str(tmp_path / "a.tlog")], stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL, start_new_session=True)
+        with GcsClient(listen=f"127.0.0.1:{gcs_port}") as gcs:
+            gcs.connect(30)
+            gcs.upload(__import__("companion.link.gcs_client", fromlist=["load_wpl"]).load_wpl(WAYPOINTS))
+            gcs.start()
+            end = time.monotonic() + 120
+            while 3 not in reached and time.monotonic() < end:  # kill it while item 4 is in progress
+                for msg in gcs._recv(time.monotonic() + 0.2):
+                    if msg.get_type() == "MISSION_ITEM_REACHED":
+                        reached.append(int(msg.seq))
+            assert 3 in reached, reached
+            comp.send_signal(signal.SIGKILL)
+            comp.wait(timeout=10)
+            saved = json.loads((state / "flight.json").read_text())["data"]
+            assert saved["flying"] and saved["current"] == 4
+            comp2 = subprocess.Popen(run + ["--tlog", str(tmp_path / "b.tlog")], stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.DEVNULL, start_new_session=True)
+            done = gcs.follow(240, reached.append)
+        assert done
+        texts = [m.text for _, m in read_tlog(tmp_path / "b.tlog") if m.get_type() == "STATUSTEXT"]
+        assert any("resumed at item 4" in t for t in texts), texts
+        assert sorted(set(reached)) == [1, 2, 3, 4, 5]  # no item lost
+    finally:
+        stop_process(comp)
+        stop_process(comp2)
+        stop_process(sitl)
