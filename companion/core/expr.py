@@ -15,6 +15,7 @@ FUNCTIONS: dict[str, Callable[..., np.ndarray]] = {
     "sin": np.sin, "cos": np.cos, "tan": np.tan, "exp": np.exp, "sqrt": np.sqrt, "log": np.log,
     "atan2": np.arctan2, "tanh": np.tanh, "abs": np.abs, "minimum": np.minimum, "maximum": np.maximum,
 }
+ARITY = {"atan2": 2, "minimum": 2, "maximum": 2}  # the others take one argument
 CONSTANTS = {"pi": np.pi, "e": np.e}
 _BINOPS = {ast.Add: np.add, ast.Sub: np.subtract, ast.Mult: np.multiply, ast.Div: np.divide, ast.Pow: np.power}
 
@@ -29,12 +30,19 @@ def compile_expr(text: str, names: tuple[str, ...] = ("t",)) -> Callable[[Mappin
         tree = ast.parse(text, mode="eval")
     except SyntaxError as exc:
         raise ExpressionError(f"cannot parse {text!r}: {exc.msg}") from None
+    except (MemoryError, RecursionError, ValueError):  # "-" * 100000 + "t", a NUL byte
+        raise ExpressionError(f"cannot parse {text[:40]!r}...: too long, nested too deeply or not text") from None
 
     def build(node: ast.AST) -> Callable[[Mapping[str, np.ndarray]], np.ndarray]:
         if isinstance(node, ast.Expression):
             return build(node.body)
         if isinstance(node, ast.Constant) and isinstance(node.value, (int, float)) and not isinstance(node.value, bool):
-            value = float(node.value)
+            try:
+                value = float(node.value)
+            except OverflowError:
+                value = float("inf")
+            if not np.isfinite(value):  # 1e999
+                raise ExpressionError(f"number {node.value!r} is not finite in {text!r}")
             return lambda env: value
         if isinstance(node, ast.Name):
             if node.id in names:
@@ -55,8 +63,15 @@ def compile_expr(text: str, names: tuple[str, ...] = ("t",)) -> Callable[[Mappin
         if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in FUNCTIONS
                 and not node.keywords):
             fn = FUNCTIONS[node.func.id]
+            arity = ARITY.get(node.func.id, 1)
+            if len(node.args) != arity:
+                raise ExpressionError(f"{node.func.id}() takes {arity} argument{'s' if arity > 1 else ''}, "
+                                      f"got {len(node.args)} in {text!r}")
             args = [build(a) for a in node.args]
             return lambda env: fn(*[a(env) for a in args])
         raise ExpressionError(f"unsupported construct {type(node).__name__} in {text!r}")
 
-    return build(tree)
+    try:
+        return build(tree)
+    except RecursionError:
+        raise ExpressionError(f"{text[:40]!r}...: nested too deeply") from None
