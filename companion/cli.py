@@ -186,6 +186,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_gcs(args: argparse.Namespace) -> int:
     """A scriptable ground station: upload / download / clear / start a mission on the companion."""
     from companion.link.gcs_client import GcsClient, GcsError, load_wpl, save_wpl
+    from companion.link.mavlink import resolve_signing_key
 
     def log(text: str) -> None:
         if not args.quiet:
@@ -193,7 +194,8 @@ def _cmd_gcs(args: argparse.Namespace) -> int:
 
     try:
         items = load_wpl(args.file) if args.action == "upload" else None
-        with GcsClient(listen=args.listen, connect=args.connect, log=log) as gcs:
+        key = resolve_signing_key(args.signing_key, args.signing_passphrase_env)
+        with GcsClient(listen=args.listen, connect=args.connect, log=log, signing_key=key) as gcs:
             sysid, compid = gcs.connect(args.timeout)
             log(f"companion {sysid}/{compid} found")
             if args.action == "upload":
@@ -348,6 +350,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--first", type=int, default=1, help="start: the first item (default 1)")
     p.add_argument("--wait", type=float, help="start: follow the mission until it completes, up to this many s")
     p.add_argument("--timeout", type=float, default=10.0, help="wait this long for the companion [s]")
+    p.add_argument("--signing-key", metavar="FILE", help="sign with the 32-byte key in FILE (chmod 600)")
+    p.add_argument("--signing-passphrase-env", metavar="VAR", help="sign with the key of the passphrase in $VAR")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_gcs)
 

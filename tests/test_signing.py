@@ -415,6 +415,23 @@ def test_no_key_configured_refuses_setup_signing(tmp_path):
         close(comp)
 
 
+def test_gcs_client_uploads_only_with_the_key(comp):
+    from companion.link.gcs_client import GcsClient, GcsError
+    from tests.test_gcs import mission_items
+
+    comp.ready = True  # no vehicle here (a client waits for a ready heartbeat)
+    address = "{}:{}".format(*comp.gcs.ep.address)
+    with GcsClient(listen=None, connect=address, signing_key=KEY) as gcs:
+        gcs.connect(5.0)
+        gcs.upload(mission_items())
+        assert len(gcs.download()) == len(mission_items())
+    with GcsClient(listen=None, connect=address, timeout_s=0.3, retries=1, component_id=191) as gcs:
+        gcs.connect(5.0)  # heartbeats are read without a key
+        with pytest.raises(GcsError):
+            gcs.clear()
+    assert len(comp.gcs.missions.items) == len(mission_items()) and comp.gcs.counters.unsigned_refused >= 1
+
+
 # ----- the SITL and the vehicle link ------------------------------------------------------------------
 def test_signing_sitl_requires_signed_commands():
     with sitl_thread(signing_key=KEY) as vehicle:

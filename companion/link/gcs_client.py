@@ -13,7 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from companion.core.plan import MissionItem
-from companion.link.mavlink import Endpoint, mav, parse_address
+from companion.link.mavlink import VEHICLE_UNSIGNED_OK, Endpoint, mav, parse_address
 from companion.link.missions import item_from_float, item_from_int, item_int_message
 
 
@@ -64,16 +64,19 @@ class GcsClient:
     """Args:
     listen: ``HOST:PORT`` to bind and wait for the companion there (udpin), or
     connect: ``HOST:PORT`` of the companion's ground-station link (udpout).
+    signing_key: sign what we send (MAVLink 2) and take only signed answers.
     """
 
     def __init__(self, listen: str | None = "127.0.0.1:14550", connect: str | None = None,
                  system_id: int = 255, component_id: int = 190, timeout_s: float = 1.5, retries: int = 5,
-                 log: Callable[[str], None] | None = None) -> None:
+                 log: Callable[[str], None] | None = None, signing_key: bytes | None = None) -> None:
         if connect:
             self.ep = Endpoint(("127.0.0.1", 0) if parse_address(connect)[0].startswith("127.") else ("0.0.0.0", 0),
                                [parse_address(connect)], system_id, component_id)
         else:
             self.ep = Endpoint(parse_address(listen or "127.0.0.1:14550"), [], system_id, component_id)
+        if signing_key is not None:
+            self.ep.setup_signing(signing_key, allow_unsigned=VEHICLE_UNSIGNED_OK.__contains__)
         self.timeout_s = timeout_s
         self.retries = retries
         self.target: tuple[int, int] | None = None
