@@ -70,6 +70,10 @@ LOCAL_OFFSET_NED = 7
 REFUSAL_REPORT_S = 5.0
 REFUSAL_WORDS = {"unsigned": "unsigned", "bad_signature": "badly signed", "replay": "replayed"}
 
+#: The parameter (index into param1..4) each command we act on reads.
+COMMAND_PARAM = {mav.MAV_CMD_COMPONENT_ARM_DISARM: 0, mav.MAV_CMD_DO_SET_MODE: 1, mav.MAV_CMD_MISSION_START: 0,
+                 mav.MAV_CMD_DO_SET_MISSION_CURRENT: 0, mav.MAV_CMD_REQUEST_MESSAGE: 0}
+
 CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
                 | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
@@ -377,6 +381,12 @@ class GroundLink:
         self.counters.commands += 1
         p = [msg.param1, msg.param2, msg.param3, msg.param4]
         comp = self.comp
+        used = COMMAND_PARAM.get(cmd)  # the parameter the command reads must be a number (NaN would disarm)
+        if used is not None and not (math.isfinite(p[used]) and abs(p[used]) < 2**31):
+            comp.statustext_limited(f"command {cmd} refused: param{used + 1} {p[used]!r} is not a valid number",
+                                    mav.MAV_SEVERITY_WARNING)
+            self._ack(rx, mav.MAV_RESULT_DENIED)
+            return
         if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
             arm = p[0] > 0.5
 
