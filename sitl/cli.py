@@ -1,7 +1,8 @@
 """The ``sitl`` command line: ``sitl run`` serves a simulated vehicle over MAVLink/UDP.
 
 On start it prints one JSON line ``{"event": "ready", "address": [host, port], ...}`` on stdout (the
-port is the one bound, useful with ``--port 0``); on exit one ``{"event": "stopped", ...}`` line.
+port is the one bound, useful with ``--port 0``); on exit one ``{"event": "stopped", ...}`` line, with
+``link``: what the link faults did (``--link-*``, SIM_LINK_*; docs/reliability.md).
 SIGINT and SIGTERM stop it cleanly (the log is flushed and closed).
 """
 
@@ -39,6 +40,16 @@ def _cmd_run(args: argparse.Namespace) -> int:
         out = tuple(parse_address(a) for a in args.out)
         gcs = (args.gcs_sysid, args.gcs_sysid_hi or args.gcs_sysid)
         signing_key = resolve_signing_key(args.signing_key, args.signing_passphrase_env)
+        for name in ("link_loss", "link_dup", "link_reorder"):
+            if not 0.0 <= getattr(args, name) <= 1.0:
+                raise ValueError(f"--{name.replace('_', '-')} is a fraction in [0, 1]")
+        if not 0.0 <= args.link_latency_ms <= 10_000.0:
+            raise ValueError("--link-latency-ms must be in [0, 10000]")
+        if not 0 <= args.link_seed <= 16_777_215:
+            raise ValueError("--link-seed must be in [0, 16777215]")
+        if not args.lockstep_wait_s > 0:
+            raise ValueError("--lockstep-wait-s must be positive")
+        outages = tuple(_outage(text) for text in args.link_outage_at)
     except (ConfigError, ValueError) as exc:
         print(f"sitl: {exc}", file=sys.stderr)
         return 2
@@ -50,7 +61,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
                        params.full_scale_array)
     opts = SitlOptions(bind=(args.bind, args.port), out=out, system_id=args.sysid, lockstep=args.lockstep,
                        speedup=args.speedup, initial=initial, log_path=args.log, gcs_sysid=gcs,
-                       signing_key=signing_key)
+                       signing_key=signing_key, link_loss=args.link_loss, link_dup=args.link_dup,
+                       link_reorder=args.link_reorder, link_latency_ms=args.link_latency_ms,
+                       link_seed=args.link_seed, link_outages=outages, lockstep_wait_s=args.lockstep_wait_s)
     try:
         vehicle = SitlVehicle(params, scenario, opts, can=can)
     except OSError as exc:
@@ -71,8 +84,19 @@ def _cmd_run(args: argparse.Namespace) -> int:
                       "rx_bad": vehicle.ep.stats.rx_bad, "ignored": vehicle.rx_ignored,
                       "rx_unsigned_refused": vehicle.ep.stats.rx_unsigned_refused,
                       "rx_bad_signature": vehicle.ep.stats.rx_bad_signature,
-                      "rx_replay": vehicle.ep.stats.rx_replay}), flush=True)
+                      "rx_replay": vehicle.ep.stats.rx_replay, "link": vehicle.link_stats()}), flush=True)
     return 0
+
+
+def _outage(text: str) -> tuple[float, float]:
+    """``T:S`` -> (start, duration) [s of vehicle time]."""
+    try:
+        start, dur = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise ValueError(f"--link-outage-at {text!r}: expected T:S (start and duration in seconds)") from None
+    if not (np.isfinite(start) and np.isfinite(dur) and start >= 0 and dur > 0):
+        raise ValueError(f"--link-outage-at {text!r}: start >= 0 and duration > 0 needed")
+    return start, dur
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -102,6 +126,20 @@ def build_parser() -> argparse.ArgumentParser:
                      help="MAVLink 2 signing with the 32-byte key in FILE (chmod 600): commands must be signed")
     run.add_argument("--signing-passphrase-env", metavar="VAR",
                      help="MAVLink 2 signing with the key MAVProxy derives from the passphrase in $VAR")
+    faults = run.add_argument_group("link faults (SIM_LINK_* from the start; docs/reliability.md)")
+    faults.add_argument("--link-loss", type=float, default=0.0, metavar="F",
+                        help="fraction of datagrams dropped, each direction")
+    faults.add_argument("--link-dup", type=float, default=0.0, metavar="F",
+                        help="fraction of datagrams duplicated, each direction")
+    faults.add_argument("--link-reorder", type=float, default=0.0, metavar="F",
+                        help="fraction of outgoing datagrams held back and sent after the next one")
+    faults.add_argument("--link-latency-ms", type=float, default=0.0, metavar="MS",
+                        help="one-way latency, each direction (lockstep: on the vehicle's clock)")
+    faults.add_argument("--link-seed", type=int, default=0, help="the faults' random seed (default 0)")
+    faults.add_argument("--link-outage-at", action="append", default=[], metavar="T:S",
+                        help="no link for S seconds from vehicle time T (repeatable)")
+    run.add_argument("--lockstep-wait-s", type=float, default=0.5, metavar="S",
+                     help="lockstep: pass a sample left unanswered this long with the last demand (default 0.5)")
     run.set_defaults(func=_cmd_run)
     return ap
 

@@ -21,7 +21,14 @@ Clocks. Real time: the vehicle's clock follows the wall clock times SIM_SPEEDUP.
 state sample (ODOMETRY, or LOCAL_POSITION_NED when ODOMETRY is off) the clock stops until one thrust
 command arrives; that command is applied and the plant advances to the next state sample. So the
 controller sees every sample, answers each with one command, and a run gives the same result every
-time, as fast as the two processes go.
+time, as fast as the two processes go. A lost sample or command does not stall it: once the controller
+has answered at all, a sample left unanswered for ``lockstep_wait_s`` of wall clock is passed with the
+last demand (counted), as a real vehicle keeps its last override; while nobody has answered yet, the
+sample is said again instead. During a link outage it runs in real time (nobody can answer).
+
+Link faults (SIM_LINK_*; ``sitl/link_faults.py``, docs/reliability.md) apply to every datagram on the
+UDP socket. In lockstep the latency is applied on the vehicle's clock: a demand takes effect two
+one-way latencies after the sample it answers.
 """
 
 from __future__ import annotations
@@ -30,6 +37,7 @@ import csv
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -42,6 +50,7 @@ from companion.link import mavlink, thrust
 from companion.link.mavlink import Address, Endpoint, Received, mav
 from companion.link.params import ParamServer, ParamSpec, ParamTable
 from sitl.faults import KINDS, ThrusterFault
+from sitl.link_faults import FaultyEndpoint, LinkFaults
 from sitl.plant import Plant
 from sitl.scenario import Scenario
 
@@ -99,6 +108,13 @@ class SitlOptions:
         GLOBAL_POSITION_INT from the local position.
     signing_key: MAVLink 2 signing (32 bytes): everything sent is signed, and only the read-only
         messages (mavlink.VEHICLE_INBOUND_UNSIGNED_OK) are taken unsigned; None: no signing.
+    link_loss / link_dup / link_reorder: fractions of datagrams dropped (each direction), duplicated
+        (each direction), held back (out) from the start (SIM_LINK_LOSS, SIM_LINK_DUP, SIM_LINK_REORD).
+    link_latency_ms: one-way latency, each direction [ms] (SIM_LINK_LAT_MS).
+    link_seed: the faults' random seed (SIM_LINK_SEED).
+    link_outages: scheduled outages, (start, duration) in seconds of vehicle time: nothing in or out.
+    lockstep_wait_s: in lockstep, a sample left unanswered this long [s, wall] is passed with the last
+        demand (once the controller has answered at all).
     """
 
     bind: Address = ("127.0.0.1", 14560)
@@ -115,6 +131,13 @@ class SitlOptions:
     rates: dict[str, float] = field(default_factory=dict)
     origin: tuple[float, float, float] = (43.0900, 5.9200, 0.0)  # Toulon roadstead, sea level
     signing_key: bytes | None = field(default=None, repr=False)
+    link_loss: float = 0.0
+    link_dup: float = 0.0
+    link_reorder: float = 0.0
+    link_latency_ms: float = 0.0
+    link_seed: int = 0
+    link_outages: tuple[tuple[float, float], ...] = ()
+    lockstep_wait_s: float = 0.5
 
 
 class SitlVehicle:
@@ -127,7 +150,13 @@ class SitlVehicle:
         self.full_scale = params.full_scale_array
         x0 = np.zeros(8) if options.initial is None else np.asarray(options.initial, dtype=float)
         self.plant = Plant(params, scenario.make_disturbance(), scenario.faults, x0=x0)
-        self.ep = Endpoint(options.bind, options.out, options.system_id, options.component_id)
+        self.outage_until_us = -1
+        self.t_us = 0
+        self.link = LinkFaults(options.link_loss, options.link_dup, options.link_reorder,
+                               options.link_latency_ms * 1e-3, options.link_seed)
+        self.link.wall_latency = not options.lockstep
+        self.ep: Endpoint = FaultyEndpoint(options.bind, options.out, options.system_id, options.component_id,
+                                           faults=self.link, blocked=self.in_outage)
         if options.signing_key is not None:  # as ArduPilot: commands, thrust and parameters signed
             self.ep.setup_signing(options.signing_key, allow_unsigned=mavlink.VEHICLE_INBOUND_UNSIGNED_OK.__contains__)
         self.can = can
@@ -145,7 +174,8 @@ class SitlVehicle:
         self._last_flags: list[int] | None = None
         self.rx_ignored = 0
         self.first_command_wall: float | None = None
-        self.outage_until_us = -1
+        self._trigger_wall = 0.0  # when the sample waiting for an answer went out (lockstep)
+        self._demand_q: deque[tuple[int, np.ndarray]] = deque()  # (effective t_us, demand): lockstep latency
         self.param_faults: dict[int, ThrusterFault | None] = {}
         self._applied = np.zeros(4)
         rates = dict(DEFAULT_RATES)
@@ -179,6 +209,18 @@ class SitlVehicle:
                       "disturbance scale (0 = off)", on_set=self._set_dist_scale),
             ParamSpec("SIM_LINK_OUT_S", 0.0, 0.0, 3600.0, False,
                       "link outage from now [s of vehicle time]: nothing in or out", on_set=self._set_outage),
+            ParamSpec("SIM_LINK_LOSS", o.link_loss, 0.0, 1.0, False,
+                      "fraction of datagrams dropped, each direction", on_set=self._link_setter("loss")),
+            ParamSpec("SIM_LINK_DUP", o.link_dup, 0.0, 1.0, False,
+                      "fraction of datagrams duplicated, each direction", on_set=self._link_setter("dup")),
+            ParamSpec("SIM_LINK_REORD", o.link_reorder, 0.0, 1.0, False,
+                      "fraction of outgoing datagrams held back and sent after the next one",
+                      on_set=self._link_setter("reorder")),
+            ParamSpec("SIM_LINK_LAT_MS", o.link_latency_ms, 0.0, 10_000.0, False,
+                      "one-way latency, each direction [ms] (lockstep: on the vehicle's clock)",
+                      on_set=lambda v: setattr(self.link, "latency_s", v * 1e-3)),
+            ParamSpec("SIM_LINK_SEED", o.link_seed, 0, 16_777_215, True, "link faults' random seed",
+                      on_set=lambda v: self.link.reseed(int(v))),
         ]
         for axis, name in enumerate(AXIS_NAMES):
             code = 0
@@ -200,11 +242,21 @@ class SitlVehicle:
 
         return refuse
 
+    def _link_setter(self, name: str):
+        return lambda v: setattr(self.link, name, float(v))
+
     def _set_outage(self, value: float) -> None:
         self.outage_until_us = self.t_us + int(value * 1e6)
 
     def in_outage(self) -> bool:
-        return self.t_us < self.outage_until_us
+        if self.t_us < self.outage_until_us:
+            return True
+        t = self.t_us * 1e-6
+        return any(start <= t < start + dur for start, dur in self.opt.link_outages)
+
+    def link_stats(self) -> dict[str, int]:
+        """The link faults' counters (``sitl run``'s "stopped" line)."""
+        return self.link.counters.as_dict()
 
     def _set_speedup(self, value: float) -> None:
         self._rebase = True
@@ -242,8 +294,7 @@ class SitlVehicle:
         self._send(mavlink.statustext(self.ep, text, severity))
 
     def _send(self, msg: mavlink.Message, to: Address | None = None) -> None:
-        if not self.in_outage():
-            self.ep.send(msg, to)
+        self.ep.send(msg, to)  # the endpoint drops it during an outage
 
     def stop(self) -> None:
         self._stop.set()
@@ -272,8 +323,26 @@ class SitlVehicle:
         return self.demand
 
     def _advance(self, dt_us: int) -> None:
+        """Integrate ``dt_us``, switching to each queued (latency-delayed) demand at its time."""
         if dt_us <= 0:
             return
+        end = self.t_us + dt_us
+        while True:
+            self._apply_queued()
+            seg_end = end
+            if self._demand_q and self._demand_q[0][0] < end:
+                seg_end = self._demand_q[0][0]
+            self._step(seg_end - self.t_us)
+            if self.t_us >= end:
+                break
+        self._apply_queued()
+
+    def _apply_queued(self) -> None:
+        while self._demand_q and self._demand_q[0][0] <= self.t_us:
+            t_us, self.demand = self._demand_q.popleft()
+            self.demand_t_us = t_us
+
+    def _step(self, dt_us: int) -> None:
         n = self._demand_now()
         tau = thrust.denormalise(n, self.full_scale)
         x_before = self.plant.x.copy()
@@ -386,6 +455,7 @@ class SitlVehicle:
             can_wait, timeout = min(timeout, 0.002), 0.0
         for rx in self.ep.poll(timeout):
             if self.in_outage():
+                self.link.counters.outage_in += 1
                 continue  # lost on the way in
             try:
                 self._handle(rx)
@@ -408,9 +478,17 @@ class SitlVehicle:
             self.first_command_wall = time.time()
         self._answered = True
         if self.armed:
-            new = np.where(np.isfinite(demand), demand, self.demand)
-            self.demand = np.clip(new, -1.0, 1.0)
-            self.demand_t_us = self.t_us
+            base = self._demand_q[-1][1] if self._demand_q else self.demand
+            new = np.clip(np.where(np.isfinite(demand), demand, base), -1.0, 1.0)
+            # In lockstep the latency is on the vehicle's clock: the demand answers the sample sent at
+            # t, which reached the controller one latency later; its answer takes one more.
+            delay_us = int(round(2e6 * self.link.latency_s)) if self.opt.lockstep else 0
+            if delay_us > 0:
+                self._demand_q.append((self.t_us + delay_us, new))
+            else:
+                self._demand_q.clear()
+                self.demand = new
+                self.demand_t_us = self.t_us
 
     def _handle(self, rx: Received) -> None:
         msg = rx.msg
@@ -495,6 +573,7 @@ class SitlVehicle:
             elif p[0] == 0.0:
                 self.armed = False
                 self.demand = np.zeros(4)
+                self._demand_q.clear()
                 result = mav.MAV_RESULT_ACCEPTED
                 self.statustext("Disarming motors", mav.MAV_SEVERITY_INFO)
             else:
@@ -533,26 +612,47 @@ class SitlVehicle:
         self._send(self.ep.encoder.command_ack_encode(cmd, result), rx.addr)
 
     # ----- the loop ----------------------------------------------------------------------------------
+    def _await_answer(self) -> None:
+        self._answered = False
+        self._trigger_wall = time.monotonic()
+
+    def _resend_trigger(self) -> None:
+        """Lockstep, before any controller has answered: the waiting sample again (it may have been lost)."""
+        name = self._trigger()
+        if name is not None:
+            self._send_stream(name)
+        self.link.counters.lockstep_resends += 1
+        self._trigger_wall = time.monotonic()
+
     def run(self, until_s: float | None = None) -> None:
         """Serve until :meth:`stop` or until the vehicle's clock reaches ``until_s``."""
         self._rebase = True
         self._emit_due()
         self._answered = not self.opt.lockstep
+        self._trigger_wall = time.monotonic()
         wall0, t0_us = 0.0, 0
         try:
             while not self._stop.is_set():
                 self._heartbeat()
                 if until_s is not None and self.t >= until_s:
                     break
-                if self.opt.lockstep:
+                if self.opt.lockstep and not self.in_outage():
+                    self._rebase = True  # an outage runs in real time from where it starts
                     if not self._answered:
-                        self._service(0.2)
-                        continue
+                        left = self.opt.lockstep_wait_s - (time.monotonic() - self._trigger_wall)
+                        if left > 0:
+                            self._service(min(0.2, left))
+                            continue
+                        if self.commands == 0 or not self.armed:  # nobody flying: say it again, keep the clock
+                            self._resend_trigger()
+                            continue
+                        self.link.counters.lockstep_timeouts += 1  # on with the last demand
                     target_us = self._next_due_us()
                     self._answered = True
                     self._advance(target_us - self.t_us)
+                    self._service(0.0)  # what came before this sample is no answer to it (a late one)
                     if self._emit_due() and not self.in_outage():
-                        self._answered = False
+                        self._await_answer()
                     self._service(0.0)
                 else:
                     if self._rebase:
@@ -562,7 +662,9 @@ class SitlVehicle:
                     while self.t_us < target_us:
                         step_to = min(target_us, self._next_due_us(), self.t_us + seg_us)
                         self._advance(max(step_to - self.t_us, 1))
-                        self._emit_due()
+                        if self._emit_due() and self.opt.lockstep and not self.in_outage():
+                            self._await_answer()  # the outage is over: lockstep again
+                            break
                     wait_us = max(0, min(self._next_due_us(), self.t_us + seg_us) - self.t_us)
                     self._service(min(0.05, wait_us * 1e-6 / self.opt.speedup))
         finally:
