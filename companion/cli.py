@@ -78,6 +78,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             bench_mpc.plot_horizons(res, args.plot)
         print(json.dumps(res, indent=1) if args.json else bench_mpc.format_table(res))
         return 0
+    if args.what == "faults":
+        from companion.bench import faults as bench_faults
+
+        res = bench_faults.run(model=args.model, quick=args.quick, phase3_s=args.phase3_s, soak=args.soak,
+                               progress=lambda text: print(f"  {text}", file=sys.stderr, flush=True))
+        print(json.dumps(res, indent=1) if args.json else bench_faults.format_table(res))
+        return 0
     raise SystemExit(f"unknown benchmark {args.what!r}")
 
 
@@ -265,13 +272,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("bench", help="benchmarks that print figures")
-    p.add_argument("what", choices=["model", "mpc", "startup"])
+    p.add_argument("what", choices=["model", "mpc", "startup", "faults"])
     p.add_argument("--json", action="store_true")
-    p.add_argument("--quick", action="store_true", help="mpc: a small set (N 10 and 40, 30 s of Phase 3)")
+    p.add_argument("--quick", action="store_true",
+                   help="mpc: a small set (N 10 and 40, 30 s of Phase 3); faults: a subset, 60 s of Phase 3")
+    p.add_argument("--model", default="nn1", help="faults: the model flown (default nn1)")
+    p.add_argument("--soak", action="store_true", help="faults: also the soak run")
     p.add_argument("--models", default="nn1,nn2", help="mpc: models")
     p.add_argument("--horizons", help="mpc: comma-separated N (default 10,20,40,80,160)")
     p.add_argument("--backends", help="mpc: QP backends (default every installed one)")
-    p.add_argument("--phase3-s", type=float, help="mpc: seconds of Phase 3 flown (default 120)")
+    p.add_argument("--phase3-s", type=float, help="mpc, faults: seconds of Phase 3 flown (default 120)")
     p.add_argument("--formulations", default="condensed,sparse", help="mpc: condensed, sparse")
     p.add_argument("--peers", default="rk4-sqp,casadi-ipopt", help="mpc: peers to run beside ours ('' for none)")
     p.add_argument("--plot", help="mpc: write the tick-time-against-N figure (PNG) here")

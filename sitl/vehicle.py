@@ -151,6 +151,7 @@ class SitlVehicle:
         x0 = np.zeros(8) if options.initial is None else np.asarray(options.initial, dtype=float)
         self.plant = Plant(params, scenario.make_disturbance(), scenario.faults, x0=x0)
         self.outage_until_us = -1
+        self._outage_from_now: float | None = None
         self.t_us = 0
         self.link = LinkFaults(options.link_loss, options.link_dup, options.link_reorder,
                                options.link_latency_ms * 1e-3, options.link_seed)
@@ -246,7 +247,12 @@ class SitlVehicle:
         return lambda v: setattr(self.link, name, float(v))
 
     def _set_outage(self, value: float) -> None:
-        self.outage_until_us = self.t_us + int(value * 1e6)
+        self._outage_from_now = value  # starts once the PARAM_VALUE that answers this set is out
+
+    def _start_outage(self) -> None:
+        if self._outage_from_now is not None:
+            self.outage_until_us = self.t_us + int(self._outage_from_now * 1e6)
+            self._outage_from_now = None
 
     def in_outage(self) -> bool:
         if self.t_us < self.outage_until_us:
@@ -462,6 +468,7 @@ class SitlVehicle:
             except Exception as exc:  # noqa: BLE001 - bad input never stops the vehicle
                 self.rx_ignored += 1
                 self.statustext(f"SITL: bad {rx.msg.get_type()}: {exc}"[:50], mav.MAV_SEVERITY_WARNING)
+            self._start_outage()
         if self.can is not None:
             for demand, _node in self.can.poll(can_wait):
                 if self.in_outage():
