@@ -89,7 +89,7 @@ def run_companion(
         cfg = replace(cfg, can=replace(cfg.can, interface=can_interface or cfg.can.interface,
                                        channel=can_channel or cfg.can.channel))
     ap = Autopilot(dt_model, params, ctrl.nmpc, mis, ctrl.observer_gain, ctrl.observer_bound)
-    rows: list[list[Any]] = []
+    rows = CompactLog()
     writer = _LogWriter(log_path) if log_path else None
 
     def log(sample, out, tau_applied, solve_ms) -> None:
@@ -128,7 +128,7 @@ def run_companion(
             signal.signal(s, h)
         if writer is not None:
             writer.close()
-    summary = summarize(SimLog(rows), mis, params, model, "vehicle", completed, ctrl.nmpc.qp_backend, dt_model.T)
+    summary = summarize(rows, mis, params, model, "vehicle", completed, ctrl.nmpc.qp_backend, dt_model.T)
     summary.update(
         horizon=ctrl.nmpc.horizon,
         transport="udp",
@@ -148,6 +148,45 @@ def run_companion(
         Path(summary_path).parent.mkdir(parents=True, exist_ok=True)
         Path(summary_path).write_text(json.dumps(summary, indent=1))
     return summary
+
+
+class CompactLog(SimLog):
+    """The run's tick rows for its summary, kept as float64 blocks: about 250 bytes a tick instead of
+    about 1.1 kB as Python lists, so a companion that runs for days does not grow by hundreds of MB."""
+
+    BLOCK = 4096
+
+    def __init__(self) -> None:
+        self._n_num = len(LOG_COLUMNS) - 1  # every column but the last (the solve status, a string)
+        self._blocks: list[np.ndarray] = []
+        self._cur = np.empty((self.BLOCK, self._n_num))
+        self._k = 0
+        self._status: list[str] = []
+
+    def append(self, row: list[Any]) -> None:
+        self._cur[self._k] = row[: self._n_num]
+        self._status.append(sys.intern(str(row[-1])))
+        self._k += 1
+        if self._k == self.BLOCK:
+            self._blocks.append(self._cur)
+            self._cur = np.empty((self.BLOCK, self._n_num))
+            self._k = 0
+
+    def _array(self) -> np.ndarray:
+        return np.concatenate(self._blocks + [self._cur[: self._k]]) if self._blocks else self._cur[: self._k]
+
+    def __len__(self) -> int:
+        return len(self._status)
+
+    @property
+    def rows(self) -> list[list[Any]]:  # type: ignore[override]
+        return [[*r.tolist(), st] for r, st in zip(self._array(), self._status)]
+
+    def column(self, name: str) -> np.ndarray:
+        i = LOG_COLUMNS.index(name)
+        if i == self._n_num:
+            raise ValueError("the status column is text")
+        return self._array()[:, i].copy()
 
 
 def _max_rss_mb() -> float:

@@ -239,9 +239,12 @@ class Counters:
     mode_switches: int = 0
     ignored: int = 0
     vehicle_restarts: int = 0
+    late_samples: int = 0
     solver_failures: int = 0
     safe_mode_events: int = 0
 
+#: A sample at most this much older than the newest is a duplicate or reordered one: dropped quietly [s].
+LATE_SAMPLE_S = 0.5
 #: A vehicle clock that jumps back by more than this, to near zero, is a vehicle that restarted [s].
 RESTART_JUMP_S = 2.0
 RESTART_NEAR_ZERO_S = 30.0
@@ -523,10 +526,12 @@ class Companion:
                 self._flag_bad("state not finite")
                 return
             if sample.t <= self._last_sample_t:
-                if sample.t < self._last_sample_t:
+                if sample.t < self._last_sample_t - LATE_SAMPLE_S:
                     self.counters.backwards += 1
                     self._flag_bad(f"vehicle clock ran backwards ({sample.t:.3f} s < {self._last_sample_t:.3f} s)")
-                return  # a repeat of the same sample: already answered
+                else:
+                    self.counters.late_samples += 1  # a duplicate, or one the network reordered: dropped
+                return
             with self._lock:
                 prev = self._last_state
                 if prev is not None and sample.rx_time > prev.rx_time + 1e-3 and sample.t - prev.t < 1.0:
