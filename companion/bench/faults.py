@@ -293,14 +293,27 @@ def signing_part() -> dict[str, Any]:
     return signing_checks()
 
 
+def restart_part(model: str = "nn1") -> dict[str, Any]:
+    from companion.bench.restart import restart_check
+
+    return restart_check(model=model)
+
+
+def soak_part(model: str = "nn1", quick: bool = False, progress=None) -> dict[str, Any]:
+    """Two hours of simulated mission (a quarter of an hour with --quick)."""
+    from companion.bench.soak import soak
+
+    return soak(0.25 if quick else 2.0, model=model, progress=progress)
+
+
 #: Each part of the JSON: a function returning its dict, or None while pending.
 PARTS: dict[str, Callable[..., dict[str, Any]] | None] = {
     "link": link_matrix,
     "bad_inputs": None,
-    "restart": None,
+    "restart": restart_part,
     "signing": signing_part,
 }
-SOAK: Callable[..., dict[str, Any]] | None = None
+SOAK: Callable[..., dict[str, Any]] | None = soak_part
 
 
 def run(model: str = "nn1", quick: bool = False, phase3_s: float | None = None, soak: bool = False,
