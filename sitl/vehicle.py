@@ -500,6 +500,9 @@ class SitlVehicle:
     def _handle(self, rx: Received) -> None:
         msg = rx.msg
         kind = msg.get_type()
+        if (msg.get_srcSystem(), msg.get_srcComponent()) == (self.opt.system_id, self.opt.component_id):
+            self.rx_ignored += 1  # our own identity from outside: a spoof or a loop; never acted on, never forwarded
+            return
         target = getattr(msg, "target_system", None)
         if target is None:  # MANUAL_CONTROL names its field "target"
             target = getattr(msg, "target", 0) if kind == "MANUAL_CONTROL" else 0
