@@ -7,6 +7,13 @@ from collections.abc import Iterable, Mapping
 from typing import Any
 
 
+def _finite(value: int | float) -> bool:
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an integer beyond float range
+        return False
+
+
 class ConfigError(ValueError):
     """A configuration value is missing, unknown, mistyped or non-physical.
 
@@ -72,7 +79,10 @@ class Section:
         value = self.raw(name, default)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.error(name, f"expected a number, got {value!r}")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:  # an integer beyond float range (TOML allows 10**400)
+            raise self.error(name, f"must be finite, got {value!r}") from None
         if not math.isfinite(value):
             raise self.error(name, f"must be finite, got {value!r}")
         if positive and value <= 0:
@@ -121,7 +131,7 @@ class Section:
             raise self.error(name, f"expected a list of {length} numbers, got {value!r}")
         out = []
         for i, item in enumerate(value):
-            if isinstance(item, bool) or not isinstance(item, (int, float)) or not math.isfinite(item):
+            if isinstance(item, bool) or not isinstance(item, (int, float)) or not _finite(item):
                 raise self.error(name, f"element {i} must be a finite number, got {item!r}")
             if nonnegative and item < 0:
                 raise self.error(name, f"element {i} must be >= 0, got {item!r}")
