@@ -22,6 +22,7 @@ Coordinates: MISSION_ITEM_INT carries lat/lon x 1e7 in global frames and metres 
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -74,6 +75,15 @@ def item_float_message(ep: Endpoint, target: tuple[int, int], item: MissionItem,
     return ep.encoder.mission_item_encode(
         target[0], target[1], item.seq, item.frame, item.command, current, item.autocontinue,
         item.param1, item.param2, item.param3, item.param4, item.x, item.y, item.z, mav.MAV_MISSION_TYPE_MISSION)
+
+
+def check_home(item: MissionItem) -> None:
+    """Item 0 (home) is not flown, but it is stored and sent back: its x, y, z must be finite numbers
+    (a MISSION_ITEM can carry NaN, which MISSION_ITEM_INT cannot send back)."""
+    codes = (mav.MAV_MISSION_INVALID_PARAM5_X, mav.MAV_MISSION_INVALID_PARAM6_Y, mav.MAV_MISSION_INVALID_PARAM7)
+    for value, code, axis in zip((item.x, item.y, item.z), codes, ("x", "y", "z")):
+        if not math.isfinite(value):
+            raise PlanError(item.seq, code, f"home {axis} is not finite ({value})", item.command)
 
 
 def describe(item: MissionItem) -> str:
@@ -216,8 +226,13 @@ class MissionServer:
         try:
             if item.seq > 0:  # item 0 is home (ArduPilot): stored, not flown
                 self.check_item(item)
+            else:
+                check_home(item)
         except PlanError as exc:
             self._refuse(rx, exc)
+            return
+        except Exception as exc:  # noqa: BLE001 - a check that fails on an absurd value is a refusal too
+            self._refuse(rx, PlanError(item.seq, mav.MAV_MISSION_ERROR, f"cannot be checked: {exc}", item.command))
             return
         up.items.append(item)
         if len(up.items) < up.count:
@@ -230,6 +245,9 @@ class MissionServer:
             self.check_mission(items)
         except PlanError as exc:
             self._refuse(rx, exc)
+            return
+        except Exception as exc:  # noqa: BLE001 - e.g. LOITER_TURNS of 1e38 turns: numpy's size limit
+            self._refuse(rx, PlanError(len(items) - 1, mav.MAV_MISSION_ERROR, f"cannot be planned: {exc}"))
             return
         self.upload = None
         self._commit(rx, items)
