@@ -122,6 +122,9 @@ def model_from_dict(data: Any, path: str | Path = "<model>") -> ModelFile:
         raise ModelFileError(path, "name must be a string and meta an object")
     try:
         arrays = {k: np.asarray(weights[k], dtype=float) for k in WEIGHT_KEYS}
+        for k, arr in arrays.items():  # b and c are vectors, the others matrices ("b": true is 0-D)
+            if arr.ndim != (1 if k in ("b", "c") else 2):
+                raise ValueError(f"{k} has shape {arr.shape}: expected a {'vector' if k in ('b', 'c') else 'matrix'}")
         model = NeuralDTModel(T=float(T), **arrays)
     except (TypeError, ValueError, OverflowError) as exc:
         raise ModelFileError(path, f"bad weights: {exc}") from exc
