@@ -12,7 +12,10 @@
   ``ratio_to_baseline``, ``failsafes`` (the companion's failsafe events), ``end_3d_err_m`` (the largest
   3D error over the last ``END_WINDOW_S`` of Phase 3: recovered?), ``wall_s``, what the SITL's faults
   did (``sitl``: its "stopped" line's counters) and the companion's counters.
-- ``bad_inputs``, ``restart``: pending (None); ``signing``: :func:`companion.bench.signing.signing_checks`;
+- ``bad_inputs``: :func:`companion.bench.bad_inputs.bad_inputs` (flood, fuzzed messages, refused missions
+  and parameters, mutated files, at a companion flying against the SITL: ``tried``, ``crashes``,
+  ``bad_commands``, ``by_kind``); ``restart``: pending (None);
+  ``signing``: :func:`companion.bench.signing.signing_checks`;
   ``soak`` (with ``soak=True``): pending.
 
 To add a part: write a function returning its dict and register it in ``PARTS`` (replacing its
@@ -293,6 +296,12 @@ def signing_part() -> dict[str, Any]:
     return signing_checks()
 
 
+def bad_inputs_part(quick: bool = False) -> dict[str, Any]:
+    from companion.bench.bad_inputs import bad_inputs
+
+    return bad_inputs(quick=quick)
+
+
 def restart_part(model: str = "nn1") -> dict[str, Any]:
     from companion.bench.restart import restart_check
 
@@ -309,7 +318,7 @@ def soak_part(model: str = "nn1", quick: bool = False, progress=None) -> dict[st
 #: Each part of the JSON: a function returning its dict, or None while pending.
 PARTS: dict[str, Callable[..., dict[str, Any]] | None] = {
     "link": link_matrix,
-    "bad_inputs": None,
+    "bad_inputs": bad_inputs_part,
     "restart": restart_part,
     "signing": signing_part,
 }
