@@ -173,3 +173,34 @@ def test_sigkill_mid_mission_and_restart_resumes_with_no_item_lost(tmp_path):
         stop_process(comp)
         stop_process(comp2)
         stop_process(sitl)
+
+
+def test_state_only_from_the_vehicle(tmp_path):
+    """ODOMETRY and HEARTBEAT from another system on the vehicle link are ignored and counted."""
+    from companion.link.mavlink import Endpoint
+
+    params = load_vehicle()
+    ctrl = load_controller("nn1")
+    ap = Autopilot(load_dt_model("nn1", params), params, ctrl.nmpc, load_mission("paper"), ctrl.observer_gain,
+                   ctrl.observer_bound)
+    comp = Companion(CompanionConfig(vehicle_address=("127.0.0.1", 9), gcs=GcsConfig(enabled=False)), ap,
+                     params.full_scale_array)
+    comp.start()
+    stranger = Endpoint(peers=[comp.ep.address], system_id=7, component_id=1, learn_peers=False)
+    try:
+        enc = stranger.encoder
+        for k in range(20):
+            stranger.send(enc.heartbeat_encode(12, 3, 128, 19, 4))  # "armed", from system 7
+            stranger.send(enc.odometry_encode(k * 125_000, 1, 12, 1.0, 2.0, 3.0, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0,
+                                              [float("nan")] * 21, [float("nan")] * 21, 0, 0, 100))
+        end = time.monotonic() + 3
+        while comp.counters.ignored < 40 and time.monotonic() < end:
+            time.sleep(0.05)
+        assert comp.counters.ignored >= 40
+        assert comp.counters.samples == 0 and comp.vehicle_seen is None and not comp.vehicle_armed
+    finally:
+        comp.stop()
+        for th in comp._threads:
+            th.join(timeout=2)
+        comp.ep.close()
+        stranger.close()
