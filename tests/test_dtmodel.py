@@ -101,3 +101,23 @@ def test_rk4_step_and_input_jacobian_agree_with_step_and_linearize(dyn, params):
         nxt, B = model.step_and_input_jacobian(xi, ui)
         assert np.allclose(nxt, model.step(xi, ui), atol=1e-12)
         assert np.allclose(B, model.linearize(xi[None], ui[None])[1][0], atol=1e-12)
+
+
+def test_rollout_workspace_and_jacobians_from_activations(params):
+    """The SQP's rollout (kept buffer, activations kept) and the Jacobians from the activations equal
+    rollout() and linearize(), also across psi wraps."""
+    rng = np.random.default_rng(12)
+    net = random_network(rng)
+    X, U = random_states(rng, 9, params)
+    x0 = X[0].copy()
+    x0[3] = 7.5  # beyond pi: the network input is wrapped
+    x0[7] = 0.5
+    ro = net.rollout_workspace(9)
+    for start in (x0, X[1]):
+        traj = ro.run(start, U @ net.W_u.T + net.b)
+        assert np.allclose(traj, net.rollout(start, U), atol=1e-12)
+        A, B, _ = net.linearize(traj[:-1], U)
+        A2, B2 = net.jacobians(ro.phi)
+        assert np.allclose(A2, A, atol=1e-12) and np.allclose(B2, B, atol=1e-14)
+    w_in = np.hstack([net.W_chi, net.W_u[:, [0, 2]] * 3.0])  # a subset of inputs, scaled
+    assert np.allclose(net.jacobians(ro.phi, w_in)[1], 3.0 * B[:, :, [0, 2]], atol=1e-14)

@@ -194,3 +194,35 @@ def test_qp_answer_that_breaks_a_constraint_is_refused():
     assert constraint_excess(prob, x) < 1e-9
     with pytest.raises(QPError):  # a trivially infeasible problem: no backend may hand back a point
         solve(QPProblem(P=np.eye(1), q=np.zeros(1), lb=np.array([1.0]), ub=np.array([0.0])), "quadprog")
+
+
+@pytest.mark.parametrize("case", ["tracking", "restoring", "speed-limit"])
+def test_sparse_and_condensed_ticks_agree(nn2, params, case):
+    """The banded QP (kept CSC, PIQP kept between QPs) and the condensed one (DAQP on kept arrays) are
+    the same problem: the same plan, also where the velocity bounds and the trust region are active."""
+    if "piqp" not in available_backends():
+        pytest.skip("piqp not installed")
+    settings = load_controller("nn2").nmpc
+    x0 = np.array([0, 0, 5, 0.3, 0.2, 0.0, 0.0, 0.0])
+    ref = np.tile(x0, (10, 1))
+    ref[:, 0] = 0.2 * 0.25 * np.arange(1, 11) + 0.5
+    d = np.zeros(4)
+    if case == "restoring":
+        x0[5] = 0.2
+    if case == "speed-limit":  # a reference running sideways faster than the sway limit
+        ref[:, 1] = 0.4 * 0.25 * np.arange(1, 11)
+        d = np.array([0.0, 5.0, 0.0, 0.0])
+    plans = []
+    for formulation, backend in (("condensed", "daqp"), ("sparse", "piqp"), ("condensed", "quadprog")):
+        if backend not in available_backends():
+            continue
+        from dataclasses import replace
+
+        mpc = NNSQP(nn2, params, replace(settings, formulation=formulation, qp_backend=backend))
+        res = [mpc.solve(x0, ref, d) for _ in range(3)]  # warm-started ticks reuse the kept buffers
+        plans.append(np.array([r.plan for r in res]))
+        assert all(r.qp_failures == 0 for r in res)
+        if case == "speed-limit":  # the velocity bounds are what holds the plan back
+            assert np.abs(res[-1].predicted[1:, 5]).max() > mpc.v_max[1] - 1e-3
+    for p in plans[1:]:
+        assert np.max(np.abs(p - plans[0]) / params.thrust_limit_array) < 1e-4

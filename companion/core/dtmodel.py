@@ -16,6 +16,7 @@ and since wrapping is locally the identity the Jacobians are unaffected.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -67,6 +68,8 @@ class NeuralDTModel:
     W_o: np.ndarray
     c: np.ndarray
     _W_in: np.ndarray = field(init=False, repr=False, compare=False)
+    _W_x: np.ndarray = field(init=False, repr=False, compare=False)
+    _M: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         eta = self.b.shape[0]
@@ -88,8 +91,14 @@ class NeuralDTModel:
             object.__setattr__(self, name, arr)
         # One matrix for the hidden layer acting on [chi, u]: a single matmul per evaluation.
         w_in = np.hstack([self.W_chi, self.W_u])
-        w_in.setflags(write=False)
-        object.__setattr__(self, "_W_in", w_in)
+        # For the rollout: the hidden layer on the whole state (W_chi in the chi columns) and the
+        # output layer on [x, tanh(z), 1] (A_bar, W_o and c side by side): two products per step.
+        w_x = np.zeros((eta, NX))
+        w_x[:, 3:8] = self.W_chi
+        m = np.hstack([self.A_bar, self.W_o, self.c[:, None]])
+        for name, arr in (("_W_in", w_in), ("_W_x", w_x), ("_M", m)):
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
 
     @property
     def hidden(self) -> int:
@@ -120,6 +129,25 @@ class NeuralDTModel:
             X[k + 1] = X[k] @ a_t + np.tanh(chi @ w_chi_t + zu[k]) @ w_o_t + self.c
         return X
 
+    def rollout_workspace(self, horizon: int) -> NeuralRollout:
+        """A reusable buffer for rollouts of ``horizon`` steps that keeps the hidden activations."""
+        return NeuralRollout(self, horizon)
+
+    def jacobians(self, phi: np.ndarray, w_in: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """A (N, 8, 8) and B (N, 8, k) of eq. (13) from the activations phi = tanh(z) (N, eta).
+
+        The tanh layer's activations give the Jacobian with no further evaluation of the network:
+        d x+ / d [chi, u] = W_o diag(1 - phi^2) [W_chi, W_u]. ``w_in``: the columns to use instead of
+        [W_chi, W_u] (eta, 5 + k): the five chi columns, then any selection or scaling of the inputs'.
+        """
+        w_in = self._W_in if w_in is None else w_in
+        dphi = 1.0 - phi * phi
+        J = np.matmul(self.W_o * dphi[:, None, :], w_in)  # (N, 8, 5 + k), one batched product
+        A = np.empty((phi.shape[0], NX, NX))
+        A[:] = self.A_bar
+        A[:, :, 3:8] += J[:, :, :NCHI]
+        return A, J[:, :, NCHI:]
+
     def step_and_input_jacobian(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """x(k+1) and B = d x(k+1) / d u at one point (the observer needs only these)."""
         x = np.asarray(x, dtype=float)
@@ -141,6 +169,54 @@ class NeuralDTModel:
         dA_x = np.einsum("nij,nj->ni", A[:, :, 3:8] - self.A_bar[:, 3:8], X[:, 3:8])
         h = phi @ self.W_o.T + self.c - dA_x - np.einsum("nij,nj->ni", B, U)
         return A, B, h
+
+
+_PI, _TWO_PI = math.pi, 2.0 * math.pi
+
+
+class NeuralRollout:
+    """Rollouts of one horizon into one buffer, keeping the hidden layer's activations.
+
+    The SQP's hot path: each step is two small products and a tanh written in place (no allocation
+    per step). Row k of the buffer is [x(k), tanh(z(k)), 1], so x(k+1) = [A_bar W_o c] row k. After
+    :meth:`run`, :attr:`X` holds the states (N+1, 8) and :attr:`phi` the activations (N, eta) that
+    :meth:`NeuralDTModel.jacobians` turns into the linearisation along the rollout. Both are views of
+    the buffer, overwritten by the next run.
+    """
+
+    def __init__(self, model: NeuralDTModel, horizon: int) -> None:
+        eta = model.hidden
+        self.model = model
+        self.horizon = horizon
+        self._V = np.zeros((horizon + 1, NX + eta + 1))
+        self._V[:, -1] = 1.0
+        self.X = self._V[:, :NX]
+        self.phi = self._V[:horizon, NX:NX + eta]
+        self._x = [self._V[k, :NX] for k in range(horizon + 1)]
+        self._h = [self._V[k, NX:NX + eta] for k in range(horizon)]
+        self._v = [self._V[k] for k in range(horizon)]
+        self._w_psi = np.ascontiguousarray(model.W_chi[:, 0])
+
+    def run(self, x0: np.ndarray, zu: np.ndarray) -> np.ndarray:
+        """States from x0 (8,) given the input part of the hidden layer zu (N, eta): W_u u(k) + b.
+
+        The network's psi input is wrapped to [-pi, pi) as in :meth:`NeuralDTModel.step`.
+        """
+        m = self.model
+        w_x, w_out, w_psi = m._W_x, m._M, self._w_psi
+        xs, hs, vs = self._x, self._h, self._v
+        dot, tanh = np.dot, np.tanh
+        xs[0][:] = x0
+        for k in range(self.horizon):
+            xk = xs[k]
+            z = dot(w_x, xk)
+            z += zu[k]
+            psi = float(xk[3])
+            if not -_PI <= psi < _PI:
+                z += w_psi * (((psi + _PI) % _TWO_PI - _PI) - psi)
+            tanh(z, out=hs[k])
+            dot(w_out, vs[k], out=xs[k + 1])
+        return self.X
 
 
 class RK4DTModel:

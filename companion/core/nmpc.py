@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.core.dtmodel import NX, DTModel
-from companion.core.qp import QPError, QPProblem, check_backend, scale_variables, solve
+from companion.core.dtmodel import NX, DTModel, NeuralDTModel
+from companion.core.qp import FEASIBILITY_TOL, QPError, QPProblem, check_backend, solve
 from companion.core.vehicle import VehicleParams
 
 FEAS_TOL = 1e-9
@@ -142,6 +142,7 @@ class NNSQP:
         self._failed: frozenset[int] = frozenset()
         self._pending_failed: frozenset[int] | None = None
         self._plan: np.ndarray | None = None  # full (N, 4) tau plan of the last tick
+        self._workspaces: dict[tuple, _Workspace] = {}
 
     # ----- mode and warm start -------------------------------------------------------------
     @property
@@ -205,85 +206,75 @@ class NNSQP:
         if self._pending_failed is not None:  # mode switches happen at a tick boundary
             self._failed, self._pending_failed = self._pending_failed, None
             self.v_max = self._v_max_under if self._failed else self._v_max_full
-        act = np.array([j for j in range(4) if j not in self._failed], dtype=int)
-        m = len(act)
-        lim = self.tau_max[act]
+        ws = self._workspace()
+        m, lim, scale, pred = ws.m, ws.lim, ws.scale, ws.pred
         r = s.r_trajectory if kind == "trajectory" else s.r_setpoint
         timings = Timings()
         d_hat = np.asarray(d_hat, dtype=float)
+        pred.begin(d_hat)
+        v_max, v_max_flat = self.v_max, ws.v_max_flat
 
         warm = self.shifted_plan()
-        u_d = np.zeros((N, m)) if u_ref is None else np.clip(np.asarray(u_ref)[:, act], -lim, lim)
+        u_d = np.zeros((N, m)) if u_ref is None else np.clip(np.asarray(u_ref)[:, ws.act], -lim, lim)
         # Step (i): the shifted previous plan, or (first tick) the feed-forward of the reference,
         # falling back to zero thrust if that is not feasible.
-        U = np.clip(warm[:, act], -lim, lim) if warm is not None else u_d.copy()
+        U = np.clip(warm[:, ws.act], -lim, lim) if warm is not None else u_d.copy()
 
-        def full(Ua: np.ndarray) -> np.ndarray:
-            out = np.zeros((N, 4))
-            out[:, act] = Ua
-            return out + d_hat
+        drift = None if offset is None else ws.steps * np.asarray(offset, dtype=float)[None, :]
 
-        drift = None if offset is None else np.arange(N + 1)[:, None] * np.asarray(offset)[None, :]
-
-        def rollout(Ua: np.ndarray) -> np.ndarray:
+        def rollout(slot: int, Ua: np.ndarray) -> np.ndarray:
             t0 = time.perf_counter()
-            X = self.model.rollout(x0, full(Ua))
+            X = pred.rollout(slot, x0, Ua)
             if drift is not None:
                 X[:, :3] += drift
             timings.rollout_ms += 1e3 * (time.perf_counter() - t0)
             return X
 
         def violation(X: np.ndarray) -> float:
-            return float(np.max(np.abs(X[1:, 4:8]) - self.v_max, initial=0.0))
+            return max(float((np.abs(X[1:, 4:8]) - v_max).max()), 0.0)
 
         def cost(X: np.ndarray, Ua: np.ndarray) -> float:
             e = X[1:] - x_ref
-            du = Ua - u_d
-            return float(np.sum(e * e * self.q) + r * np.sum(du * du))
+            e *= e
+            du = (Ua - u_d).ravel()
+            return float(e.ravel() @ ws.q_flat) + r * float(du @ du)
 
-        X = rollout(U)
+        cur = 0  # the rollout slot holding X, the current sequence's prediction
+        X = rollout(cur, U)
         viol, J = violation(X), cost(X, U)
         if warm is None and viol > FEAS_TOL:
             U0 = np.zeros((N, m))
-            X0 = rollout(U0)
-            if violation(X0) < viol:
-                U, X, viol, J = U0, X0, violation(X0), cost(X0, U0)
+            X0 = rollout(1, U0)
+            viol0 = violation(X0)
+            if viol0 < viol:
+                cur, U, X, viol, J = 1, U0, X0, viol0, cost(X0, U0)
         delta = s.trust_init
         iterations, qp_failures = 0, 0
         status = "max_iterations"
-        scale = np.tile(lim, N)  # per-variable tau_max, also the input box
-        v_max_flat = np.tile(self.v_max, N)
-        q_flat = np.tile(self.q, N)
-        vel_rows = (np.arange(N)[:, None] * NX + np.arange(4, 8)[None, :]).ravel()
+        n_u = N * m
 
         slowest = 0.0  # the longest QP iteration so far [s]
         restore_tried = False
         out_of_time = False
         while iterations < s.max_iterations and not out_of_time:
             t0 = time.perf_counter()
-            A, B, _ = self.model.linearize(X[:-1], full(U))
+            A, Bs = pred.linearize(cur, X, U)  # Bs: d x / d (dU / tau_max), the scaled input
             t1 = time.perf_counter()
             timings.linearize_ms += 1e3 * (t1 - t0)
             err = (X[1:] - x_ref).ravel()
-            u_flat = U.ravel()
             xv = X[1:, 4:8].ravel()
-            allowed = np.maximum(v_max_flat, np.abs(xv))  # relaxed while restoring
-            over = np.abs(xv) > v_max_flat + FEAS_TOL
+            axv = np.abs(xv)
+            allowed = np.maximum(v_max_flat, axv)  # relaxed while restoring
+            over = axv > v_max_flat + FEAS_TOL
             restore = bool(over.any()) and not restore_tried
             # Restoration step: the first QP of a tick whose plan leaves the box minimises the
             # linearised excess alone, so the vehicle brakes as hard as the trust region allows instead
             # of riding the limit. Later QPs track again within the excess left (an excess that cannot
             # be removed, a failed sway thruster against a sway disturbance, must not stop tracking).
             restore_tried |= restore
-            gap = np.where(over, np.sign(xv) * v_max_flat - xv, 0.0)
-            if s.formulation == "sparse":
-                base = build_sparse_qp(A, B[:, :, act], err, q_flat, r, u_flat - u_d.ravel(), xv, allowed,
-                                       over if restore else None, gap)
-            else:
-                base = build_condensed_qp(condense(A, B[:, :, act]), vel_rows, err, q_flat, r,
-                                          u_flat - u_d.ravel(), xv, allowed, over if restore else None, gap)
-            n_u = N * m
-            var_scale = scale if s.formulation == "condensed" else np.concatenate([scale, np.ones(N * NX)])
+            gap = np.where(over, np.sign(xv) * v_max_flat - xv, 0.0) if restore else None
+            u_s = U.ravel() / scale  # the current sequence in units of tau_max
+            ws.qp.build(A, Bs, err, r, (U - u_d).ravel(), xv, allowed, over if restore else None, gap)
             timings.build_qp_ms += 1e3 * (time.perf_counter() - t1)
 
             accepted_any = False
@@ -294,29 +285,30 @@ class NNSQP:
                     status = "deadline"
                     break
                 iterations += 1
-                tr = delta * scale
-                prob = with_input_bounds(base, np.maximum(-scale - u_flat, -tr), np.minimum(scale - u_flat, tr))
+                # Input box intersected with the trust region, in units of tau_max.
+                lb = np.maximum(-1.0 - u_s, -delta)
+                ub = np.minimum(1.0 - u_s, delta)
                 t2 = time.perf_counter()
                 try:
-                    sol = solve(scale_variables(prob, var_scale), s.qp_backend)
-                    step = (var_scale * sol.x)[:n_u]
+                    y = ws.qp.solve(lb, ub)
                 except QPError:
                     qp_failures += 1
-                    step = None
+                    y = None
                 timings.qp_ms += 1e3 * (time.perf_counter() - t2)
-                if step is None:
+                if y is None:
                     delta *= s.trust_shrink
                     if delta < s.trust_min:
                         break
                     continue
-                step_norm = float(np.max(np.abs(step) / scale)) if step.size else 0.0
+                step_norm = float(np.abs(y).max()) if n_u else 0.0
                 if step_norm <= s.eps:
                     if restore:
                         break  # nothing to restore by: track instead
                     status = "converged"
                     break
-                U_c = np.clip(U + step.reshape(N, m), -lim, lim)
-                X_c = rollout(U_c)
+                U_c = U + (y * scale).reshape(N, m)
+                np.clip(U_c, -lim, lim, out=U_c)
+                X_c = rollout(1 - cur, U_c)
                 viol_c, J_c = violation(X_c), cost(X_c, U_c)
                 slowest = max(slowest, time.perf_counter() - t_it)
                 if viol <= FEAS_TOL:
@@ -326,7 +318,7 @@ class NNSQP:
                 else:  # infeasible plan: track, never letting the excess grow
                     ok = viol_c <= FEAS_TOL or (viol_c <= viol + FEAS_TOL and J_c < J)
                 if ok:
-                    U, X, J, viol = U_c, X_c, J_c, viol_c
+                    cur, U, X, J, viol = 1 - cur, U_c, X_c, J_c, viol_c
                     delta = min(delta * s.trust_grow, s.trust_max)
                     accepted_any = True
                     break
@@ -346,10 +338,256 @@ class NNSQP:
         if viol > FEAS_TOL and status != "deadline":
             status = "restoring"
         plan = np.zeros((N, 4))
-        plan[:, act] = U
+        plan[:, ws.act] = U
         self._plan = plan
         tau = np.clip(plan[0], -self.params.thrust_limit_array, self.params.thrust_limit_array)
-        return SolveResult(tau, plan.copy(), X, iterations, status, viol, J, qp_failures, timings)
+        return SolveResult(tau, plan.copy(), X.copy(), iterations, status, viol, J, qp_failures, timings)
+
+    def _workspace(self) -> _Workspace:
+        """The constants and buffers of the current horizon and actuated axes (kept across ticks)."""
+        act = tuple(j for j in range(4) if j not in self._failed)
+        key = (act, self.v_max.tobytes())
+        ws = self._workspaces.get(key)
+        if ws is None:
+            ws = _Workspace(self.model, self.settings, np.array(act, dtype=int), self.tau_max, self.v_max, self.q)
+            self._workspaces[key] = ws
+        return ws
+
+
+class _NeuralPredictor:
+    """Rollouts and Jacobians of a :class:`NeuralDTModel` on the actuated inputs, from kept buffers.
+
+    Two rollout slots (the current sequence's and a candidate's); each keeps the hidden activations,
+    from which the linearisation along it follows in one batched product (no second evaluation).
+    """
+
+    def __init__(self, model: NeuralDTModel, N: int, act: np.ndarray, lim: np.ndarray) -> None:
+        self.model = model
+        self.slots = (model.rollout_workspace(N), model.rollout_workspace(N))
+        self._w_u_t = np.ascontiguousarray(model.W_u[:, act].T)  # (m, eta)
+        # [W_chi, W_u[:, act] * tau_max]: B comes out in units of the thrust limits.
+        self._w_in = np.ascontiguousarray(np.hstack([model.W_chi, model.W_u[:, act] * lim]))
+        self._zu0 = model.b
+
+    def begin(self, d_hat: np.ndarray) -> None:
+        """d_hat is held over the horizon: its part of the hidden layer is one vector per tick."""
+        self._zu0 = self.model.W_u @ d_hat + self.model.b
+
+    def rollout(self, slot: int, x0: np.ndarray, Ua: np.ndarray) -> np.ndarray:
+        zu = Ua @ self._w_u_t
+        zu += self._zu0
+        return self.slots[slot].run(x0, zu)
+
+    def linearize(self, slot: int, X: np.ndarray, Ua: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.model.jacobians(self.slots[slot].phi, self._w_in)
+
+
+class _GenericPredictor:
+    """The same for any :class:`DTModel` (the RK4 baseline): its own rollout and linearisation."""
+
+    def __init__(self, model: DTModel, N: int, act: np.ndarray, lim: np.ndarray) -> None:
+        self.model, self.act, self.lim = model, act, lim
+        self._full = np.zeros((N, 4))
+        self._d = np.zeros(4)
+
+    def begin(self, d_hat: np.ndarray) -> None:
+        self._d = d_hat
+
+    def _inputs(self, Ua: np.ndarray) -> np.ndarray:
+        self._full[:, self.act] = Ua
+        return self._full + self._d
+
+    def rollout(self, slot: int, x0: np.ndarray, Ua: np.ndarray) -> np.ndarray:
+        return self.model.rollout(x0, self._inputs(Ua))
+
+    def linearize(self, slot: int, X: np.ndarray, Ua: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        A, B, _ = self.model.linearize(X[:-1], self._inputs(Ua))
+        return A, B[:, :, self.act] * self.lim
+
+
+class _Workspace:
+    """What the SQP keeps for one horizon and set of actuated axes: constants and buffers."""
+
+    def __init__(self, model: DTModel, settings: NMPCSettings, act: np.ndarray, tau_max: np.ndarray,
+                 v_max: np.ndarray, q: np.ndarray) -> None:
+        N = settings.horizon
+        self.act = act
+        self.m = len(act)
+        self.lim = tau_max[act]
+        self.scale = np.tile(self.lim, N)  # per-variable tau_max, also the input box
+        self.v_max_flat = np.tile(v_max, N)
+        self.q_flat = np.tile(q, N)
+        self.steps = np.arange(N + 1, dtype=float)[:, None]
+        predictor = _NeuralPredictor if isinstance(model, NeuralDTModel) else _GenericPredictor
+        self.pred = predictor(model, N, act, self.lim)
+        qp = _SparseQP if settings.formulation == "sparse" else _CondensedQP
+        self.qp = qp(N, self.m, self.q_flat, self.scale, settings.qp_backend)
+
+
+class _CondensedQP:
+    """QP (14) in y = dU / tau_max with the states eliminated: a dense problem in N m variables.
+
+    H = Gamma' Q Gamma + R, Gamma = d X(1..N) / d y (:func:`condense` in scaled units); the velocity rows
+    of Gamma are the two-sided rows allowed - xv >= Gamma_v y >= -allowed - xv. DAQP is called on the
+    kept arrays directly; other backends get a :class:`QPProblem`.
+    """
+
+    def __init__(self, N: int, m: int, q_flat: np.ndarray, scale: np.ndarray, backend: str) -> None:
+        n = N * m
+        self.N, self.n, self.backend = N, n, backend
+        self.q_flat, self.sqrt_q = q_flat, np.sqrt(q_flat)[:, None]
+        self.scale, self.scale2 = scale, scale * scale
+        self.gamma = np.zeros((N * NX, n))  # blocks above the diagonal stay zero
+        self.Gv = np.empty((4 * N, n))
+        self._vel = self.gamma.reshape(N, NX, n)[:, 4:8, :]
+        self.bu = np.empty(n + 4 * N)  # DAQP: simple bounds on y first, then the velocity rows
+        self.bl = np.empty(n + 4 * N)
+        self.sense = np.zeros(n + 4 * N, dtype=np.intc)
+        self.H = self.f = None
+
+    def build(self, A, Bs, err, r, du_ref, xv, allowed, restore_mask, gap) -> None:
+        n, gamma, Gv = self.n, self.gamma, self.Gv
+        condense(A, Bs, out=gamma)
+        Gv.reshape(self.N, 4, n)[:] = self._vel
+        if restore_mask is not None:
+            Vo = Gv[restore_mask]
+            H = Vo.T @ Vo
+            H.ravel()[:: n + 1] += RESTORE_REG * self.scale2
+            f = -(Vo.T @ gap[restore_mask])
+        else:
+            Gq = gamma * self.sqrt_q
+            H = Gq.T @ Gq
+            H.ravel()[:: n + 1] += r * self.scale2
+            f = gamma.T @ (self.q_flat * err)
+            f += (r * self.scale) * du_ref
+        self.H, self.f = H, f
+        np.subtract(allowed, xv, out=self.bu[n:])
+        np.subtract(-allowed, xv, out=self.bl[n:])
+
+    def problem(self, lb: np.ndarray, ub: np.ndarray) -> QPProblem:
+        n = self.n
+        return QPProblem(P=self.H, q=self.f, G=self.Gv, h=self.bu[n:].copy(), lb=lb, ub=ub, hl=self.bl[n:].copy())
+
+    def solve(self, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
+        """The step y within lb <= y <= ub; :class:`QPError` when the backend fails."""
+        if self.backend != "daqp":
+            return solve(self.problem(lb, ub), self.backend).x
+        import daqp
+
+        n, bu, bl = self.n, self.bu, self.bl
+        bu[:n] = ub
+        bl[:n] = lb
+        try:
+            x, _obj, exitflag, _info = daqp.solve(self.H, self.f, self.Gv, bu, bl, self.sense)
+        except Exception as exc:  # noqa: BLE001
+            raise QPError(f"raised {type(exc).__name__}: {exc}", self.problem(lb, ub), "daqp") from exc
+        if exitflag <= 0:
+            raise QPError("no solution (infeasible or not converged)", self.problem(lb, ub), "daqp")
+        x = np.asarray(x, dtype=float)
+        gx = self.Gv @ x
+        excess = max(float((lb - x).max()), float((x - ub).max()), float((gx - bu[n:]).max()),
+                     float((bl[n:] - gx).max()))
+        if not excess <= FEASIBILITY_TOL:  # also NaN
+            raise QPError(f"returned a point that violates the constraints by {excess:.2e}", self.problem(lb, ub),
+                          "daqp")
+        return x
+
+
+class _SparseQP:
+    """The same QP with the state steps kept: z = (y, dX), banded, in N (m + 8) variables.
+
+    The equality rows dX(i+1) = A_i dX(i) + B_i y_i keep one CSC structure for the horizon (built once);
+    each linearisation writes only its values. PIQP keeps its solver between QPs (``update``: no new
+    symbolic factorisation); other backends get a :class:`QPProblem`.
+    """
+
+    def __init__(self, N: int, m: int, q_flat: np.ndarray, scale: np.ndarray, backend: str) -> None:
+        from scipy import sparse
+
+        n_u, n_x = N * m, N * NX
+        self.N, self.m, self.n_u, self.n_x, self.backend = N, m, n_u, n_x, backend
+        self.q_flat, self.scale, self.scale2 = q_flat, scale, scale * scale
+        self.vel = n_u + (np.arange(N)[:, None] * NX + np.arange(4, 8)[None, :]).ravel()
+        # Equalities dX_i - A_i dX_{i-1} - B_i y_i = 0: the CSC pattern once, with each entry's source
+        # in [-B (N, 8, m) flattened, -A[1:] (N-1, 8, 8) flattened, ones].
+        ib, rb, cb = np.meshgrid(np.arange(N), np.arange(NX), np.arange(m), indexing="ij")
+        ia, ra, ca = np.meshgrid(np.arange(1, N), np.arange(NX), np.arange(NX), indexing="ij")
+        eye = np.arange(n_x)
+        rows = np.concatenate([(ib * NX + rb).ravel(), (ia * NX + ra).ravel(), eye])
+        cols = np.concatenate([(ib * m + cb).ravel(), (n_u + (ia - 1) * NX + ca).ravel(), n_u + eye])
+        self.n_b, self.n_a = ib.size, ia.size
+        label = sparse.csc_matrix((np.arange(1, rows.size + 1, dtype=float), (rows, cols)),
+                                  shape=(n_x, n_u + n_x))
+        label.sort_indices()
+        self._perm = label.data.astype(np.intp) - 1
+        self._src = np.ones(rows.size)
+        self.Aeq = sparse.csc_matrix((np.zeros(rows.size), label.indices.copy(), label.indptr.copy()),
+                                     shape=(n_x, n_u + n_x))
+        self.P = sparse.csc_matrix((np.ones(n_u + n_x), np.arange(n_u + n_x), np.arange(n_u + n_x + 1)),
+                                   shape=(n_u + n_x, n_u + n_x))
+        self.c = np.zeros(n_u + n_x)
+        self.b = np.zeros(n_x)
+        self.lb = np.full(n_u + n_x, -np.inf)
+        self.ub = np.full(n_u + n_x, np.inf)
+        self._piqp = None
+
+    def build(self, A, Bs, err, r, du_ref, xv, allowed, restore_mask, gap) -> None:
+        n_u, n_b, n_a = self.n_u, self.n_b, self.n_a
+        src = self._src
+        np.negative(Bs.ravel(), out=src[:n_b])
+        np.negative(A[1:].ravel(), out=src[n_b:n_b + n_a])
+        self.Aeq.data[:] = src[self._perm]
+        h, c = self.P.data, self.c
+        if restore_mask is not None:
+            h[:n_u] = RESTORE_REG * self.scale2
+            h[n_u:] = RESTORE_REG
+            h[self.vel[restore_mask]] = 1.0
+            c[:] = 0.0
+            c[self.vel[restore_mask]] = -gap[restore_mask]
+        else:
+            h[:n_u] = r * self.scale2
+            h[n_u:] = self.q_flat
+            np.multiply(r * self.scale, du_ref, out=c[:n_u])
+            np.multiply(self.q_flat, err, out=c[n_u:])
+        self.lb[self.vel] = -allowed - xv
+        self.ub[self.vel] = allowed - xv
+        self._changed = True
+
+    def problem(self, lb: np.ndarray, ub: np.ndarray) -> QPProblem:
+        n_u = self.n_u
+        return QPProblem(P=self.P.copy(), q=self.c.copy(), A=self.Aeq.copy(), b=self.b,
+                         lb=np.concatenate([lb, self.lb[n_u:]]), ub=np.concatenate([ub, self.ub[n_u:]]))
+
+    def solve(self, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
+        if self.backend != "piqp":
+            return solve(self.problem(lb, ub), self.backend).x[: self.n_u]
+        import piqp
+
+        n_u = self.n_u
+        self.lb[:n_u] = lb
+        self.ub[:n_u] = ub
+        try:
+            if self._piqp is None:
+                self._piqp = piqp.SparseSolver()
+                self._piqp.settings.verbose = False
+                self._piqp.setup(self.P, self.c, self.Aeq, self.b, None, None, None, self.lb, self.ub)
+            elif self._changed:
+                self._piqp.update(P=self.P, c=self.c, A=self.Aeq, x_l=self.lb, x_u=self.ub)
+            else:
+                self._piqp.update(x_l=self.lb, x_u=self.ub)
+            self._changed = False
+            status = self._piqp.solve()
+        except Exception as exc:  # noqa: BLE001
+            self._piqp = None
+            raise QPError(f"raised {type(exc).__name__}: {exc}", self.problem(lb, ub), "piqp") from exc
+        if status != piqp.PIQP_SOLVED:
+            raise QPError(f"no solution ({status})", self.problem(lb, ub), "piqp")
+        x = np.asarray(self._piqp.result.x, dtype=float)
+        excess = max(float((self.lb - x).max()), float((x - self.ub).max()), float(np.abs(self.Aeq @ x).max()))
+        if not excess <= FEASIBILITY_TOL:
+            raise QPError(f"returned a point that violates the constraints by {excess:.2e}", self.problem(lb, ub),
+                          "piqp")
+        return x[:n_u]
 
 
 def build_condensed_qp(gamma, vel_rows, err, q_flat, r, du_ref, xv, allowed, restore_mask, gap) -> QPProblem:
@@ -423,17 +661,18 @@ def with_input_bounds(base: QPProblem, lb_u: np.ndarray, ub_u: np.ndarray) -> QP
                      np.concatenate([ub_u, base.ub[k:]]), base.A, base.b, base.hl)
 
 
-def condense(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+def condense(A: np.ndarray, B: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """Sensitivity of the stacked states x(1..N) to the stacked inputs u(0..N-1) along eq. (13).
 
     Block (i, j) is A_i ... A_{j+1} B_j for j <= i, zero above the diagonal. Shapes: A (N, n, n),
-    B (N, n, m) -> (N n, N m).
+    B (N, n, m) -> (N n, N m). ``out``: an array of that shape to write into (its blocks above the
+    diagonal must be zero; they are not written).
     """
     N, n, m = B.shape
-    gamma = np.zeros((N * n, N * m))
+    gamma = np.zeros((N * n, N * m)) if out is None else out
     gamma[0:n, 0:m] = B[0]
     for i in range(1, N):
         rows = slice(i * n, (i + 1) * n)
-        gamma[rows, : i * m] = A[i] @ gamma[(i - 1) * n : i * n, : i * m]
+        np.matmul(A[i], gamma[(i - 1) * n : i * n, : i * m], out=gamma[rows, : i * m])
         gamma[rows, i * m : (i + 1) * m] = B[i]
     return gamma
