@@ -179,6 +179,8 @@ class GroundLink:
         self.cfg = cfg
         sysid = cfg.system_id if cfg.system_id is not None else comp.cfg.vehicle_system_id
         self.ep = Endpoint(cfg.bind, cfg.peers, sysid, cfg.component_id, learn_peers=True)
+        allowed = frozenset(cfg.allowed_system_ids)
+        self.ep.learn_filter = lambda m: m.get_srcSystem() in allowed  # strangers never become peers
         self.ep.tlog = tlog
         self.counters = GroundCounters()
         self.params = ParamServer(comp.table, self.ep, comp.statustext)
@@ -342,6 +344,10 @@ class GroundLink:
                 result, why = self.comp.request_mode(int(msg.custom_mode))
                 if why:
                     self.comp.statustext(why, mav.MAV_SEVERITY_WARNING)
+                # answered as ArduPilot does: COMMAND_ACK with the message's id as the command
+                self.ep.send(self.ep.encoder.command_ack_encode(mav.MAVLINK_MSG_ID_SET_MODE, result, 0, 0,
+                                                                msg.get_srcSystem(), msg.get_srcComponent()),
+                             rx.addr)
         elif kind in ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT"):
             if msg.target_system == self.ep.system_id and msg.target_component in (0, self.ep.component_id):
                 self.on_setpoint(rx)

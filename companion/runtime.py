@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import math
+import socket
 import sys
 import threading
 import time
@@ -240,6 +241,7 @@ class Counters:
     ignored: int = 0
     vehicle_restarts: int = 0
     late_samples: int = 0
+    implausible_times: int = 0
     solver_failures: int = 0
     safe_mode_events: int = 0
 
@@ -248,6 +250,8 @@ LATE_SAMPLE_S = 0.5
 #: A vehicle clock that jumps back by more than this, to near zero, is a vehicle that restarted [s].
 RESTART_JUMP_S = 2.0
 RESTART_NEAR_ZERO_S = 30.0
+#: Timed messages in a row from the new base that confirm a restart (one odd message is not one).
+RESTART_CONFIRM = 3
 #: Consecutive ticks without a usable solve before the QP backend is swapped, then before safe mode.
 SOLVER_SWAP_AFTER = 3
 SOLVER_SAFE_AFTER = 6
@@ -325,6 +329,13 @@ class Companion:
         self.ready = False  # the vehicle found and its streams requested
         self._clock_reset = threading.Event()
         self._vehicle_clock = -math.inf  # the latest time any of the vehicle's timed messages carried
+        self._vehicle_clock_wall = 0.0
+        self._restart_candidate: tuple[float, float, float, int] | None = None  # (first t, last t, wall, n)
+        host, port = cfg.vehicle_address
+        try:
+            self._vehicle_addr = (socket.gethostbyname(host), port)
+        except OSError:
+            self._vehicle_addr = (host, port)
         self._bad_ticks = 0  # consecutive ticks without a usable solve
         self.safe_mode: str | None = None
         self._backend_swapped = False
@@ -480,18 +491,14 @@ class Companion:
     def _on_message(self, rx: Received) -> None:
         msg = rx.msg
         kind = msg.get_type()
-        if (msg.get_srcSystem(), msg.get_srcComponent()) != self.vehicle:
+        if (msg.get_srcSystem(), msg.get_srcComponent()) != self.vehicle or rx.addr != self._vehicle_addr:
             self.counters.ignored += 1
-            return  # state and status only from the vehicle (ground stations use the GCS link)
+            return  # state and status only from the vehicle, at its address (ground stations use the GCS link)
         self.vehicle_seen = rx.rx_time  # any message: no need to wait for the next 1 Hz heartbeat
         if kind != "STATUSTEXT":
             t_msg = self._vehicle_time(msg)
-            if t_msg is not None:  # any timed message tells a vehicle that restarted (its clock back near 0)
-                if t_msg < self._vehicle_clock - RESTART_JUMP_S and t_msg < RESTART_NEAR_ZERO_S:
-                    self._vehicle_clock = t_msg
-                    self._vehicle_restarted(t_msg)
-                else:
-                    self._vehicle_clock = max(self._vehicle_clock, t_msg)
+            if t_msg is not None:
+                self._watch_clock(t_msg, rx.rx_time)
         if self.gcs is not None:
             self.gcs.relay(rx)
         if kind == "HEARTBEAT":
@@ -525,6 +532,10 @@ class Companion:
             if not np.all(np.isfinite(sample.x)) or not math.isfinite(sample.t):
                 self._flag_bad("state not finite")
                 return
+            prev = self._last_state
+            if prev is not None and sample.t > prev.t + self._plausible_ahead_s(prev.t, prev.rx_time, sample.rx_time):
+                self._flag_bad(f"state from the future (t = {sample.t:.3g} s, last {prev.t:.3f} s): ignored")
+                return
             if sample.t <= self._last_sample_t:
                 if sample.t < self._last_sample_t - LATE_SAMPLE_S:
                     self.counters.backwards += 1
@@ -542,6 +553,33 @@ class Companion:
                 self._last_state = sample
                 self.counters.samples += 1
             self._new_state.set()
+
+    def _plausible_ahead_s(self, last_t: float, last_wall: float, now_wall: float) -> float:
+        """How far past ``last_t`` the vehicle's clock can be by now (a generous bound)."""
+        return max(10.0, 10.0 * self.T) + 2.0 * max(1.0, self._rate) * max(0.0, now_wall - last_wall)
+
+    def _watch_clock(self, t: float, wall: float) -> None:
+        """Follow the vehicle's clock over every timed message, to tell a restart (the clock back near
+        zero) from one odd message: a restart is confirmed by RESTART_CONFIRM messages in a row that
+        go on from the new base. A time far ahead of any plausible clock is not adopted."""
+        clock, clock_wall = self._vehicle_clock, self._vehicle_clock_wall
+        if t < clock - RESTART_JUMP_S and t < RESTART_NEAR_ZERO_S:
+            cand = self._restart_candidate
+            if cand is None or t < cand[1] - 1e-6 or t > cand[1] + self._plausible_ahead_s(cand[1], cand[2], wall):
+                self._restart_candidate = (t, t, wall, 1)
+            else:
+                self._restart_candidate = (cand[0], t, wall, cand[3] + 1)
+            if self._restart_candidate[3] >= RESTART_CONFIRM:
+                self._restart_candidate = None
+                self._vehicle_clock, self._vehicle_clock_wall = t, wall
+                self._vehicle_restarted(t)
+            return
+        self._restart_candidate = None
+        if clock == -math.inf or t <= clock + self._plausible_ahead_s(clock, clock_wall, wall):
+            if t > clock:
+                self._vehicle_clock, self._vehicle_clock_wall = t, wall
+        else:
+            self.counters.implausible_times += 1
 
     @staticmethod
     def _vehicle_time(msg) -> float | None:
@@ -908,6 +946,7 @@ class Companion:
         failed_now: frozenset[int] = frozenset()
         was_active = False
         idle_pace: tuple[float, float] | None = None  # (vehicle t, wall) when idling began (lockstep)
+        prev_sample_t: float | None = None
         while not self._stop.is_set():
             if wall_end is not None and time.monotonic() > wall_end:
                 self._note("wall-clock limit reached")
@@ -938,6 +977,13 @@ class Companion:
                     last_sent = now
                 continue
             last_good = now
+            if self.cfg.lockstep and self.failsafe is None and prev_sample_t is not None \
+                    and sample.t - prev_sample_t > self.tunables.state_timeout_s:
+                # In lockstep the wall clock says nothing; a gap on the vehicle's clock is the outage.
+                self.failsafe = f"no state for {sample.t - prev_sample_t:.1f} s of vehicle time"
+                self.counters.failsafe_events += 1
+                self.statustext(f"failsafe: {self.failsafe}", mav.MAV_SEVERITY_CRITICAL)
+            prev_sample_t = sample.t
             if self._clock_reset.is_set():  # the vehicle restarted: its clock starts again
                 self._clock_reset.clear()
                 t_start = last_tick_t = None

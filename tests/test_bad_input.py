@@ -107,12 +107,15 @@ def test_built_packets_carry_the_extreme_values_through_the_real_parser():
 
 
 # ----- a companion without a vehicle: the ground-station link ----------------------------------------------
-def quiet_companion(state_dir, source: str = "odometry", max_items: int = 500) -> tuple[Companion, B.Watch]:
-    """A companion (NN-1, no vehicle: commands to it time out at once) with its handlers watched."""
+def quiet_companion(state_dir, source: str = "odometry", max_items: int = 500,
+                    vehicle=("127.0.0.1", 9)) -> tuple[Companion, B.Watch]:
+    """A companion (NN-1, no vehicle: commands to it time out at once) with its handlers watched.
+
+    ``vehicle``: the vehicle's address (state is taken only from there)."""
     ctrl = load_controller("nn1")
     paper = load_mission("paper")
     ap = Autopilot(load_dt_model("nn1", PARAMS), PARAMS, ctrl.nmpc, paper, ctrl.observer_gain, ctrl.observer_bound)
-    cfg = CompanionConfig(vehicle_address=("127.0.0.1", 9), state_dir=str(state_dir), state_source=source,
+    cfg = CompanionConfig(vehicle_address=vehicle, state_dir=str(state_dir), state_source=source,
                           command_retries=0, command_timeout_s=0.02, gcs=GcsConfig(peers=(), max_items=max_items))
     comp = Companion(cfg, ap, FS, missions={"paper": paper})
     comp.ready = True
@@ -235,8 +238,8 @@ def test_a_setpoint_is_refused_or_inside_the_envelope_and_limits(name, data):
 @pytest.fixture(scope="module", params=["odometry", "local_position"])
 def vehicle_comp(request):
     with tempfile.TemporaryDirectory() as tmp:
-        comp, watch = quiet_companion(Path(tmp) / "state", source=request.param)
-        sock = B.udp_socket()
+        sock = B.udp_socket()  # the "vehicle": the companion takes state only from its address
+        comp, watch = quiet_companion(Path(tmp) / "state", source=request.param, vehicle=sock.getsockname())
         yield comp, watch, sock
         sock.close()
         shut(comp)
@@ -441,7 +444,7 @@ nan, inf = math.nan, math.inf
     ([wp(0), wp(1, command=21)], mav.MAV_MISSION_UNSUPPORTED),                                    # NAV_LAND
     ([wp(0), wp(1, command=65535)], mav.MAV_MISSION_UNSUPPORTED),
     ([wp(0), wp(1, frame=12)], mav.MAV_MISSION_UNSUPPORTED_FRAME),
-    ([wp(0), wp(1, 18, x=2.0, p1=1e38, p3=3.0)], mav.MAV_MISSION_ERROR),                         # 1e38 turns
+    ([wp(0), wp(1, 18, x=2.0, p1=1e38, p3=3.0)], mav.MAV_MISSION_INVALID_PARAM1),                # 1e38 turns
     ([wp(0), wp(1, 18, x=2.0, p1=1.0, p3=nan)], mav.MAV_MISSION_INVALID_PARAM3),
     ([wp(0, x=nan), wp(1, x=3.0)], mav.MAV_MISSION_INVALID_PARAM5_X),                             # NaN home
 ])
@@ -674,9 +677,7 @@ def test_autopilot_tick_refuses_a_non_finite_state_with_value_error(x, i, bad):
         autopilot().tick(_AP.get("t", 0.0) + 1.0, x)
 
 
-# ----- found, not fixed here: the fixes belong to files being changed by others (see the report) -----------
-@pytest.mark.xfail(strict=True, reason="Endpoint.poll keeps a partial frame across datagrams: the valid datagram "
-                                       "that follows a truncated one from the same peer is lost (mavlink.py)")
+# ----- found by this campaign and fixed: each test failed before its fix ---------------------------------
 def test_a_truncated_datagram_does_not_swallow_the_next(gcs_comp):
     comp, _, probe = gcs_comp
     target = (comp.gcs.ep.system_id, comp.gcs.ep.component_id)
@@ -686,8 +687,6 @@ def test_a_truncated_datagram_does_not_swallow_the_next(gcs_comp):
     assert probe.wait("PARAM_VALUE", 1.0) is not None
 
 
-@pytest.mark.xfail(strict=True, reason="Endpoint learns every sender and evicts the first learned: 8 new source "
-                                       "ports (any system id) push the ground station out (mavlink.py / ground.py)")
 def test_new_source_ports_do_not_evict_the_ground_station():
     with tempfile.TemporaryDirectory() as tmp:
         comp, _ = quiet_companion(Path(tmp) / "state")
@@ -728,15 +727,11 @@ def _odometry(t_us: int) -> bytes:
                                        "q": [1.0, 0.0, 0.0, 0.0]}, (1, 1))
 
 
-@pytest.mark.xfail(strict=True, reason="runtime.py takes one timed message near t = 0 as a vehicle restart: "
-                                       "MANUAL, the mission stops")
 def test_one_forged_early_sample_does_not_stop_the_mission(tmp_path):
     mode, ticks = _one_forged_packet(tmp_path, _odometry(1000))
     assert mode == 3 and ticks >= 6
 
 
-@pytest.mark.xfail(strict=True, reason="runtime.py accepts a sample from the far future: every later sample is "
-                                       "'backwards', a failsafe that never clears (vehicle clock beyond 30 s)")
 def test_one_forged_future_sample_does_not_latch_the_failsafe(tmp_path):
     mode, ticks = _one_forged_packet(tmp_path, _odometry(2**64 - 1), clock_s=40.0)
     assert mode == 3 and ticks >= 6

@@ -107,6 +107,8 @@ RESULT_NAMES = {
 EARTH_RADIUS_M = 6378137.0
 #: The feed-forward check samples the reference this often [s].
 CHECK_STEP_S = 0.25
+#: The longest orbit one NAV_LOITER_TURNS may ask for [m] (10 h at 0.5 m/s); its reference is tabulated.
+MAX_ORBIT_M = 20_000.0
 _AXES = (("surge force", "N"), ("sway force", "N"), ("heave force", "N"), ("yaw moment", "N m"))
 
 
@@ -292,6 +294,10 @@ def check_item(item: MissionItem, limits: PlanLimits, params: VehicleParams, ori
             fail(MAV_MISSION_INVALID_PARAM3, f"radius is not finite ({p3})")
         if p3 == 0:
             fail(MAV_MISSION_INVALID_PARAM3, "radius 0")
+        length = 2.0 * math.pi * abs(p3) * p1
+        if length > MAX_ORBIT_M:  # its reference would be built in memory: bound it
+            fail(MAV_MISSION_INVALID_PARAM1, f"{p1:g} turns of {abs(p3):g} m: {length / 1e3:.0f} km of orbit, "
+                                             f"more than {MAX_ORBIT_M / 1e3:g} km")
     codes = (MAV_MISSION_INVALID_PARAM5_X, MAV_MISSION_INVALID_PARAM6_Y, MAV_MISSION_INVALID_PARAM7)
     for value, code, axis in zip((item.x, item.y, item.z), codes, ("x", "y", "z")):
         if not math.isfinite(value):

@@ -75,6 +75,13 @@ def parse_address(text: str, default_host: str = "127.0.0.1") -> Address:
     return (host or default_host, p)
 
 
+def _reset_parser(parser) -> None:
+    """Drop a parser's partial frame (each UDP datagram holds whole MAVLink frames)."""
+    parser.buf = bytearray()
+    parser.buf_index = 0
+    parser.expected_length = mav.HEADER_LEN_V1 + 2
+
+
 class TlogWriter:
     """A MAVLink telemetry log (.tlog): each packet preceded by its 8-byte big-endian time in µs since
     the epoch, as MAVProxy writes it, so pymavlink's ``mavlogdump.py`` and MAVExplorer read it.
@@ -382,6 +389,8 @@ class Endpoint:
         self.fixed_peers: list[Address] = [tuple(p) for p in peers]  # type: ignore[misc]
         self.learned: dict[Address, float] = {}
         self.learn_peers = learn_peers
+        #: learn a sender as a peer only when one of its messages passes this (None: any valid one)
+        self.learn_filter: Callable[[Message], bool] | None = None
         self.max_peers = max_peers
         self.system_id = system_id
         self.component_id = component_id
@@ -505,7 +514,11 @@ class Endpoint:
             except Exception:  # pymavlink raises MAVError and others on malformed input
                 self.stats.rx_bad += 1
                 parser.refusals.clear()
+                _reset_parser(parser)
                 continue
+            if parser.buf_len() > 0:  # a frame cut short: UDP never continues it in the next datagram
+                self.stats.rx_bad += 1
+                _reset_parser(parser)
             if parser.refusals:
                 self._refused(parser, addr)
             valid = False
@@ -522,8 +535,11 @@ class Endpoint:
                 if self.tlog is not None:
                     self.tlog.write(raw)
                 out.append(Received(m, addr, now, raw))
-            if valid and self.learn_peers and addr not in self.fixed_peers:
-                if addr not in self.learned and len(self.learned) >= self.max_peers:
+            if valid and self.learn_peers and addr not in self.fixed_peers and (
+                    self.learn_filter is None or any(self.learn_filter(m) for m in msgs)):
+                if addr in self.learned:
+                    del self.learned[addr]  # refreshed: the least recently heard peer goes first
+                elif len(self.learned) >= self.max_peers:
                     self.learned.pop(next(iter(self.learned)))
                 self.learned[addr] = now
         return out
