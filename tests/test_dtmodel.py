@@ -119,5 +119,5 @@ def test_rollout_workspace_and_jacobians_from_activations(params):
         A, B, _ = net.linearize(traj[:-1], U)
         A2, B2 = net.jacobians(ro.phi)
         assert np.allclose(A2, A, atol=1e-12) and np.allclose(B2, B, atol=1e-14)
-    w_in = np.hstack([net.W_chi, net.W_u[:, [0, 2]] * 3.0])  # a subset of inputs, scaled
-    assert np.allclose(net.jacobians(ro.phi, w_in)[1], 3.0 * B[:, :, [0, 2]], atol=1e-14)
+    basis = net.jacobian_basis(net.W_u[:, [0, 2]] * 3.0)  # a subset of inputs, scaled
+    assert np.allclose(net.jacobians(ro.phi, basis)[1], 3.0 * B[:, :, [0, 2]], atol=1e-14)

@@ -70,6 +70,7 @@ class NeuralDTModel:
     _W_in: np.ndarray = field(init=False, repr=False, compare=False)
     _W_x: np.ndarray = field(init=False, repr=False, compare=False)
     _M: np.ndarray = field(init=False, repr=False, compare=False)
+    _K: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         eta = self.b.shape[0]
@@ -99,6 +100,9 @@ class NeuralDTModel:
         for name, arr in (("_W_in", w_in), ("_W_x", w_x), ("_M", m)):
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
+        k = self.jacobian_basis()
+        k.setflags(write=False)
+        object.__setattr__(self, "_K", k)
 
     @property
     def hidden(self) -> int:
@@ -133,20 +137,26 @@ class NeuralDTModel:
         """A reusable buffer for rollouts of ``horizon`` steps that keeps the hidden activations."""
         return NeuralRollout(self, horizon)
 
-    def jacobians(self, phi: np.ndarray, w_in: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """A (N, 8, 8) and B (N, 8, k) of eq. (13) from the activations phi = tanh(z) (N, eta).
+    def jacobian_basis(self, w_u: np.ndarray | None = None) -> np.ndarray:
+        """K (eta, 8 (8 + k)) such that [A - A_bar, B] = (1 - phi^2) @ K, one row per step.
 
         The tanh layer's activations give the Jacobian with no further evaluation of the network:
-        d x+ / d [chi, u] = W_o diag(1 - phi^2) [W_chi, W_u]. ``w_in``: the columns to use instead of
-        [W_chi, W_u] (eta, 5 + k): the five chi columns, then any selection or scaling of the inputs'.
+        d x+ / d [x, u] = W_o diag(1 - phi^2) [W_x, W_u], linear in 1 - phi^2, so the whole horizon's
+        Jacobians are one matrix product. ``w_u``: input columns to use instead of W_u (eta, k): a
+        selection or scaling of the inputs.
         """
-        w_in = self._W_in if w_in is None else w_in
-        dphi = 1.0 - phi * phi
-        J = np.matmul(self.W_o * dphi[:, None, :], w_in)  # (N, 8, 5 + k), one batched product
-        A = np.empty((phi.shape[0], NX, NX))
-        A[:] = self.A_bar
-        A[:, :, 3:8] += J[:, :, :NCHI]
-        return A, J[:, :, NCHI:]
+        w_u = self.W_u if w_u is None else w_u
+        w = np.hstack([self._W_x, w_u])  # (eta, 8 + k)
+        return np.ascontiguousarray((self.W_o.T[:, :, None] * w[:, None, :]).reshape(self.hidden, -1))
+
+    def jacobians(self, phi: np.ndarray, basis: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """A (N, 8, 8) and B (N, 8, k) of eq. (13) from the activations phi = tanh(z) (N, eta).
+
+        ``basis``: from :meth:`jacobian_basis` (default: all four inputs, unscaled).
+        """
+        K = self._K if basis is None else basis
+        J = ((1.0 - phi * phi) @ K).reshape(phi.shape[0], NX, -1)
+        return J[:, :, :NX] + self.A_bar, J[:, :, NX:]
 
     def step_and_input_jacobian(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """x(k+1) and B = d x(k+1) / d u at one point (the observer needs only these)."""

@@ -60,10 +60,11 @@ class InputDisturbanceObserver:
                 dd = np.linalg.solve(B[4:8], err[4:8])
             except np.linalg.LinAlgError:
                 dd = np.linalg.lstsq(B[4:8], err[4:8], rcond=None)[0]
-            if np.all(np.isfinite(dd)):
-                self.d_hat = np.clip(self.d_hat + self.gain * dd, -self.bound, self.bound)
+            if np.isfinite(dd).all():
+                self.d_hat = np.minimum(np.maximum(self.d_hat + self.gain * dd, -self.bound), self.bound)
                 resid = err[:3] - B[:3] @ dd
-                self.offset = np.clip(self.offset + self.gain * resid, -self.offset_bound, self.offset_bound)
+                self.offset = np.minimum(np.maximum(self.offset + self.gain * resid, -self.offset_bound),
+                                         self.offset_bound)
         return self.d_hat.copy()
 
     def applied(self, x: np.ndarray, tau: np.ndarray) -> None:

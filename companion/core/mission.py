@@ -258,7 +258,11 @@ class MissionRunner:
         now = self.local_time(t)
         tau = now + T * np.arange(1, N + 1)
         lo = np.maximum(tau - h, 0.0)
-        pts = np.concatenate([[now], np.stack([lo, tau, tau + h], axis=1).ravel()])
+        pts = np.empty(1 + 3 * N)  # now, then (tau - h, tau, tau + h) per step
+        pts[0] = now
+        pts[1::3] = lo
+        pts[2::3] = tau
+        pts[3::3] = tau + h
         S = self.reference.states(pts, psi_branch)
         trip = S[1:].reshape(N, 3, 8)
         accel = (trip[:, 2, 4:8] - trip[:, 0, 4:8]) / (tau + h - lo)[:, None]

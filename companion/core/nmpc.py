@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -26,6 +27,7 @@ from companion.core.qp import FEASIBILITY_TOL, QPError, QPProblem, check_backend
 from companion.core.vehicle import VehicleParams
 
 FEAS_TOL = 1e-9
+_max = np.maximum.reduce
 #: Regularisation of the restoration QP (its objective is the velocity excess in (m/s)^2).
 RESTORE_REG = 1e-8
 #: How the QP of each SQP iteration is posed: states eliminated (dense, N^2) or kept (banded, N).
@@ -131,7 +133,8 @@ class NNSQP:
         self.model = model
         self.params = params
         self.settings = settings
-        self.tau_max = params.thrust_limit_array * (1.0 - settings.input_margin)
+        self._tau_limit = params.thrust_limit_array
+        self.tau_max = self._tau_limit * (1.0 - settings.input_margin)
         self._v_max_full = params.speed_limit_array - np.asarray(settings.velocity_margin)
         under = settings.underactuated_velocity_margin
         self._v_max_under = self._v_max_full if under is None else params.speed_limit_array - np.asarray(under)
@@ -166,13 +169,16 @@ class NNSQP:
         if shifted is None:
             return np.zeros(4)
         self._plan = shifted
-        return np.clip(shifted[0], -self.params.thrust_limit_array, self.params.thrust_limit_array)
+        return _clip(shifted[0], self._tau_limit)
 
     def shifted_plan(self) -> np.ndarray | None:
         """Step (i) of Algorithm 2: the previous plan shifted by one, its last input repeated."""
         if self._plan is None:
             return None
-        return np.vstack([self._plan[1:], self._plan[-1:]])
+        shifted = np.empty_like(self._plan)
+        shifted[:-1] = self._plan[1:]
+        shifted[-1] = self._plan[-1]
+        return shifted
 
     # ----- the tick --------------------------------------------------------------------------
     def solve(
@@ -215,10 +221,10 @@ class NNSQP:
         v_max, v_max_flat = self.v_max, ws.v_max_flat
 
         warm = self.shifted_plan()
-        u_d = np.zeros((N, m)) if u_ref is None else np.clip(np.asarray(u_ref)[:, ws.act], -lim, lim)
+        u_d = np.zeros((N, m)) if u_ref is None else _clip(np.asarray(u_ref)[:, ws.act], lim)
         # Step (i): the shifted previous plan, or (first tick) the feed-forward of the reference,
         # falling back to zero thrust if that is not feasible.
-        U = np.clip(warm[:, ws.act], -lim, lim) if warm is not None else u_d.copy()
+        U = _clip(warm[:, ws.act], lim) if warm is not None else u_d.copy()
 
         drift = None if offset is None else ws.steps * np.asarray(offset, dtype=float)[None, :]
 
@@ -231,7 +237,7 @@ class NNSQP:
             return X
 
         def violation(X: np.ndarray) -> float:
-            return max(float((np.abs(X[1:, 4:8]) - v_max).max()), 0.0)
+            return max(float(_max(np.abs(X[1:, 4:8]) - v_max, axis=None)), 0.0)
 
         def cost(X: np.ndarray, Ua: np.ndarray) -> float:
             e = X[1:] - x_ref
@@ -300,14 +306,14 @@ class NNSQP:
                     if delta < s.trust_min:
                         break
                     continue
-                step_norm = float(np.abs(y).max()) if n_u else 0.0
+                step_norm = float(_max(np.abs(y))) if n_u else 0.0
                 if step_norm <= s.eps:
                     if restore:
                         break  # nothing to restore by: track instead
                     status = "converged"
                     break
                 U_c = U + (y * scale).reshape(N, m)
-                np.clip(U_c, -lim, lim, out=U_c)
+                np.minimum(np.maximum(U_c, -lim, out=U_c), lim, out=U_c)
                 X_c = rollout(1 - cur, U_c)
                 viol_c, J_c = violation(X_c), cost(X_c, U_c)
                 slowest = max(slowest, time.perf_counter() - t_it)
@@ -340,7 +346,7 @@ class NNSQP:
         plan = np.zeros((N, 4))
         plan[:, ws.act] = U
         self._plan = plan
-        tau = np.clip(plan[0], -self.params.thrust_limit_array, self.params.thrust_limit_array)
+        tau = _clip(plan[0], self._tau_limit)
         return SolveResult(tau, plan.copy(), X.copy(), iterations, status, viol, J, qp_failures, timings)
 
     def _workspace(self) -> _Workspace:
@@ -354,6 +360,11 @@ class NNSQP:
         return ws
 
 
+def _clip(a: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    """np.clip(a, -limit, limit) without np.clip's wrapper (a tenth of these ticks' cost is such calls)."""
+    return np.minimum(np.maximum(a, -limit), limit)
+
+
 class _NeuralPredictor:
     """Rollouts and Jacobians of a :class:`NeuralDTModel` on the actuated inputs, from kept buffers.
 
@@ -365,8 +376,8 @@ class _NeuralPredictor:
         self.model = model
         self.slots = (model.rollout_workspace(N), model.rollout_workspace(N))
         self._w_u_t = np.ascontiguousarray(model.W_u[:, act].T)  # (m, eta)
-        # [W_chi, W_u[:, act] * tau_max]: B comes out in units of the thrust limits.
-        self._w_in = np.ascontiguousarray(np.hstack([model.W_chi, model.W_u[:, act] * lim]))
+        # Inputs W_u[:, act] * tau_max: B comes out in units of the thrust limits.
+        self._basis = model.jacobian_basis(model.W_u[:, act] * lim)
         self._zu0 = model.b
 
     def begin(self, d_hat: np.ndarray) -> None:
@@ -379,7 +390,7 @@ class _NeuralPredictor:
         return self.slots[slot].run(x0, zu)
 
     def linearize(self, slot: int, X: np.ndarray, Ua: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self.model.jacobians(self.slots[slot].phi, self._w_in)
+        return self.model.jacobians(self.slots[slot].phi, self._basis)
 
 
 class _GenericPredictor:
@@ -494,83 +505,87 @@ class _CondensedQP:
 
 
 class _SparseQP:
-    """The same QP with the state steps kept: z = (y, dX), banded, in N (m + 8) variables.
+    """The same QP with the state steps kept, banded, in N (m + 8) variables ordered by stage:
+    z = (y_0, dX(1), y_1, dX(2), ...).
 
-    The equality rows dX(i+1) = A_i dX(i) + B_i y_i keep one CSC structure for the horizon (built once);
+    The equality rows dX(i+1) = A_i dX(i) + B_i y_i keep one CSC pattern for the horizon (built once);
     each linearisation writes only its values. PIQP keeps its solver between QPs (``update``: no new
-    symbolic factorisation); other backends get a :class:`QPProblem`.
+    symbolic factorisation; :data:`PIQP_SETTINGS`). Other backends get a :class:`QPProblem`.
     """
 
     def __init__(self, N: int, m: int, q_flat: np.ndarray, scale: np.ndarray, backend: str) -> None:
         from scipy import sparse
 
-        n_u, n_x = N * m, N * NX
+        w = m + NX  # variables per stage
+        n_u, n_x, n = N * m, N * NX, N * w
         self.N, self.m, self.n_u, self.n_x, self.backend = N, m, n_u, n_x, backend
         self.q_flat, self.scale, self.scale2 = q_flat, scale, scale * scale
-        self.vel = n_u + (np.arange(N)[:, None] * NX + np.arange(4, 8)[None, :]).ravel()
-        # Equalities dX_i - A_i dX_{i-1} - B_i y_i = 0: the CSC pattern once, with each entry's source
-        # in [-B (N, 8, m) flattened, -A[1:] (N-1, 8, 8) flattened, ones].
+        stage = np.arange(N)[:, None] * w
+        self.iy = (stage + np.arange(m)[None, :]).ravel()  # position of y_i[j] in z, in (i, j) order
+        self.ix = (stage + m + np.arange(NX)[None, :]).ravel()  # of dX(i+1)[s], in (i, s) order
+        self.vel = (stage + m + np.arange(4, 8)[None, :]).ravel()  # the velocities' positions
+        # Equalities dX(i+1) - A_i dX(i) - B_i y_i = 0 (row block i): the CSC pattern once, with each
+        # entry's source in [-B (N, 8, m) flattened, -A[1:] (N-1, 8, 8) flattened, ones].
         ib, rb, cb = np.meshgrid(np.arange(N), np.arange(NX), np.arange(m), indexing="ij")
         ia, ra, ca = np.meshgrid(np.arange(1, N), np.arange(NX), np.arange(NX), indexing="ij")
-        eye = np.arange(n_x)
-        rows = np.concatenate([(ib * NX + rb).ravel(), (ia * NX + ra).ravel(), eye])
-        cols = np.concatenate([(ib * m + cb).ravel(), (n_u + (ia - 1) * NX + ca).ravel(), n_u + eye])
+        rows = np.concatenate([(ib * NX + rb).ravel(), (ia * NX + ra).ravel(), np.arange(n_x)])
+        cols = np.concatenate([ib * w + cb, (ia - 1) * w + m + ca, self.ix.reshape(N, NX)], axis=None)
         self.n_b, self.n_a = ib.size, ia.size
-        label = sparse.csc_matrix((np.arange(1, rows.size + 1, dtype=float), (rows, cols)),
-                                  shape=(n_x, n_u + n_x))
+        label = sparse.csc_matrix((np.arange(1, rows.size + 1, dtype=float), (rows, cols)), shape=(n_x, n))
         label.sort_indices()
         self._perm = label.data.astype(np.intp) - 1
         self._src = np.ones(rows.size)
-        self.Aeq = sparse.csc_matrix((np.zeros(rows.size), label.indices.copy(), label.indptr.copy()),
-                                     shape=(n_x, n_u + n_x))
-        self.P = sparse.csc_matrix((np.ones(n_u + n_x), np.arange(n_u + n_x), np.arange(n_u + n_x + 1)),
-                                   shape=(n_u + n_x, n_u + n_x))
-        self.c = np.zeros(n_u + n_x)
+        self.Aeq = sparse.csc_matrix((np.zeros(rows.size), label.indices.copy(), label.indptr.copy()), shape=(n_x, n))
+        self.P = sparse.csc_matrix((np.ones(n), np.arange(n), np.arange(n + 1)), shape=(n, n))
+        self.c = np.zeros(n)
         self.b = np.zeros(n_x)
-        self.lb = np.full(n_u + n_x, -np.inf)
-        self.ub = np.full(n_u + n_x, np.inf)
+        self.lb = np.full(n, -np.inf)
+        self.ub = np.full(n, np.inf)
         self._piqp = None
+        self._changed = True
 
     def build(self, A, Bs, err, r, du_ref, xv, allowed, restore_mask, gap) -> None:
-        n_u, n_b, n_a = self.n_u, self.n_b, self.n_a
+        n_b, n_a, iy, ix = self.n_b, self.n_a, self.iy, self.ix
         src = self._src
         np.negative(Bs.ravel(), out=src[:n_b])
         np.negative(A[1:].ravel(), out=src[n_b:n_b + n_a])
         self.Aeq.data[:] = src[self._perm]
         h, c = self.P.data, self.c
         if restore_mask is not None:
-            h[:n_u] = RESTORE_REG * self.scale2
-            h[n_u:] = RESTORE_REG
+            h[iy] = RESTORE_REG * self.scale2
+            h[ix] = RESTORE_REG
             h[self.vel[restore_mask]] = 1.0
             c[:] = 0.0
             c[self.vel[restore_mask]] = -gap[restore_mask]
         else:
-            h[:n_u] = r * self.scale2
-            h[n_u:] = self.q_flat
-            np.multiply(r * self.scale, du_ref, out=c[:n_u])
-            np.multiply(self.q_flat, err, out=c[n_u:])
+            h[iy] = r * self.scale2
+            h[ix] = self.q_flat
+            c[iy] = (r * self.scale) * du_ref
+            c[ix] = self.q_flat * err
         self.lb[self.vel] = -allowed - xv
         self.ub[self.vel] = allowed - xv
         self._changed = True
 
     def problem(self, lb: np.ndarray, ub: np.ndarray) -> QPProblem:
-        n_u = self.n_u
-        return QPProblem(P=self.P.copy(), q=self.c.copy(), A=self.Aeq.copy(), b=self.b,
-                         lb=np.concatenate([lb, self.lb[n_u:]]), ub=np.concatenate([ub, self.ub[n_u:]]))
+        lo, hi = self.lb.copy(), self.ub.copy()
+        lo[self.iy], hi[self.iy] = lb, ub
+        return QPProblem(P=self.P.copy(), q=self.c.copy(), A=self.Aeq.copy(), b=self.b, lb=lo, ub=hi)
 
     def solve(self, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
-        if self.backend != "piqp":
-            return solve(self.problem(lb, ub), self.backend).x[: self.n_u]
+        if self.backend != "piqp" or not _piqp_kept():
+            return solve(self.problem(lb, ub), self.backend).x[self.iy]
         import piqp
 
-        n_u = self.n_u
-        self.lb[:n_u] = lb
-        self.ub[:n_u] = ub
+        self.lb[self.iy] = lb
+        self.ub[self.iy] = ub
         try:
             if self._piqp is None:
-                self._piqp = piqp.SparseSolver()
-                self._piqp.settings.verbose = False
-                self._piqp.setup(self.P, self.c, self.Aeq, self.b, None, None, None, self.lb, self.ub)
+                solver = piqp.SparseSolver()
+                solver.settings.verbose = False
+                for k, v in PIQP_SETTINGS.items():
+                    setattr(solver.settings, k, v)
+                solver.setup(self.P, self.c, self.Aeq, self.b, None, None, None, self.lb, self.ub)
+                self._piqp = solver
             elif self._changed:
                 self._piqp.update(P=self.P, c=self.c, A=self.Aeq, x_l=self.lb, x_u=self.ub)
             else:
@@ -583,11 +598,30 @@ class _SparseQP:
         if status != piqp.PIQP_SOLVED:
             raise QPError(f"no solution ({status})", self.problem(lb, ub), "piqp")
         x = np.asarray(self._piqp.result.x, dtype=float)
-        excess = max(float((self.lb - x).max()), float((x - self.ub).max()), float(np.abs(self.Aeq @ x).max()))
-        if not excess <= FEASIBILITY_TOL:
+        excess = max(float(_max(self.lb - x)), float(_max(x - self.ub)), float(_max(np.abs(self.Aeq @ x))))
+        if not excess <= FEASIBILITY_TOL:  # also NaN
             raise QPError(f"returned a point that violates the constraints by {excess:.2e}", self.problem(lb, ub),
                           "piqp")
-        return x[:n_u]
+        return x[self.iy]
+
+
+#: PIQP's settings for the kept solver. Its Ruiz equilibration (10 passes per update, an eighth of a QP at
+#: N = 160) is skipped: the variables are already in units of order one. Its multistage KKT backend
+#: was tried and hit its iteration limit on 5 % of the N = 160 QPs (NN-1), where the default LDL' never did.
+PIQP_SETTINGS: dict = {"preconditioner_iter": 0}
+
+
+@lru_cache(maxsize=1)
+def _piqp_kept() -> bool:
+    """PIQP's solver object with update() and setup(..., h_l, h_u, x_l, x_u) (PIQP >= 0.6); imported on
+    first use, not at start-up."""
+    try:
+        import piqp
+    except ImportError:
+        return False
+    version = tuple(int(p) for p in piqp.__version__.split(".")[:2] if p.isdigit())
+    return version >= (0, 6) and hasattr(piqp.SparseSolver, "update")
+
 
 
 def build_condensed_qp(gamma, vel_rows, err, q_flat, r, du_ref, xv, allowed, restore_mask, gap) -> QPProblem:

@@ -44,9 +44,21 @@ def body_reference(p: np.ndarray, dp: np.ndarray, psi: np.ndarray, r: np.ndarray
 
 def move_to_branch(psi: np.ndarray, psi_branch: float) -> np.ndarray:
     """Unwrap a heading sequence and shift it by whole turns so its first value is nearest ``psi_branch``."""
-    psi = np.unwrap(psi)
-    shift = 2.0 * math.pi * np.round((psi_branch - psi[0]) / (2.0 * math.pi))
+    psi = np.asarray(psi, dtype=float)
+    # np.unwrap changes nothing where no step exceeds pi (the usual case along a horizon): skip its
+    # dozen array operations then. NaN fails the test and takes np.unwrap, as before.
+    if psi.size > 1 and not float(np.abs(psi[1:] - psi[:-1]).max()) < math.pi:
+        psi = np.unwrap(psi)
+    # Python's round() is np.round's half-to-even on a float: the same whole number of turns.
+    shift = 2.0 * math.pi * round((psi_branch - float(psi[0])) / (2.0 * math.pi))
     return psi + shift
+
+
+def _full(a, shape: tuple[int, ...]) -> np.ndarray:
+    """``a`` as an array of ``shape`` (an expression that is a constant gives a number)."""
+    if isinstance(a, np.ndarray) and a.shape == shape:
+        return a
+    return np.broadcast_to(a, shape)
 
 
 @dataclass(frozen=True)
@@ -73,10 +85,13 @@ class TrajectoryReference:
 
     def positions(self, t: np.ndarray) -> np.ndarray:
         t = np.asarray(t, dtype=float)
-        x = np.broadcast_to(self._fx({"t": t}), t.shape)
-        y = np.broadcast_to(self._fy({"t": t, "x": x}), t.shape)
-        z = np.broadcast_to(self._fz({"t": t, "x": x, "y": y}), t.shape)
-        return np.stack([x, y, z], axis=-1)
+        out = np.empty(t.shape + (3,))
+        x = _full(self._fx({"t": t}), t.shape)
+        y = _full(self._fy({"t": t, "x": x}), t.shape)
+        out[..., 0] = x
+        out[..., 1] = y
+        out[..., 2] = self._fz({"t": t, "x": x, "y": y})  # a constant broadcasts
+        return out
 
     def derivatives(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """p, p' and p'' at times t, each (n, 3)."""
@@ -161,7 +176,7 @@ class SetpointReference:
 
     def _profile(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         a, v, ta, tc = self.spec.accel, self._v, self._t_acc, self._t_cruise
-        t = np.clip(t, 0.0, self.arrival_s)
+        t = np.minimum(np.maximum(t, 0.0), self.arrival_s)  # np.clip, without its wrapper's cost
         s = np.where(
             t < ta,
             0.5 * a * t**2,
