@@ -13,7 +13,6 @@ import time
 import numpy as np
 
 from companion.config import CONFIG_DIR, load_controller, load_mission, load_vehicle
-from companion.core import qp
 from companion.core.autopilot import Autopilot
 from companion.ground import GcsConfig
 from companion.link.gcs_client import GcsClient
@@ -36,23 +35,27 @@ def test_qp_backend_that_raises_or_answers_garbage(tmp_path, monkeypatch):
     ctrl = load_controller("nn1")
     ap = Autopilot(load_dt_model("nn1", params), params, ctrl.nmpc, mission, ctrl.observer_gain, ctrl.observer_bound)
     fault = {"kind": None}
-    real_daqp, real_qpsolvers = qp._daqp_direct, None
+    import daqp
     import qpsolvers
 
-    real_qpsolvers = qpsolvers.solve_qp
+    real_daqp, real_qpsolvers = daqp.solve, qpsolvers.solve_qp
 
-    def faulty(real):
-        def solve(*args, **kwargs):
-            if fault["kind"] == "raise":
-                raise RuntimeError("backend exploded")
-            if fault["kind"] == "garbage":
-                n = args[0].n if hasattr(args[0], "n") else np.shape(args[1])[0]
-                return np.full(n, 1e30)  # wildly outside the bounds
-            return real(*args, **kwargs)
-        return solve
+    def faulty_daqp(H, f, *args, **kwargs):  # the backends themselves, wherever they are called from
+        if fault["kind"] == "raise":
+            raise RuntimeError("backend exploded")
+        if fault["kind"] == "garbage":
+            return np.full(len(f), 1e30), 0.0, 1, {}  # "solved", wildly outside the bounds
+        return real_daqp(H, f, *args, **kwargs)
 
-    monkeypatch.setattr(qp, "_daqp_direct", faulty(real_daqp))
-    monkeypatch.setattr(qpsolvers, "solve_qp", faulty(real_qpsolvers))
+    def faulty_qpsolvers(P, q, *args, **kwargs):
+        if fault["kind"] == "raise":
+            raise RuntimeError("backend exploded")
+        if fault["kind"] == "garbage":
+            return np.full(len(q), np.nan)
+        return real_qpsolvers(P, q, *args, **kwargs)
+
+    monkeypatch.setattr(daqp, "solve", faulty_daqp)
+    monkeypatch.setattr(qpsolvers, "solve_qp", faulty_qpsolvers)
     with sitl_thread("nominal", lockstep=True, initial=np.r_[mission.start_position, 0, 0, 0, 0, 0]) as v:
         comp = Companion(CompanionConfig(vehicle_address=v.ep.address, lockstep=True, gcs=GcsConfig(enabled=False)),
                          ap, params.full_scale_array)
