@@ -121,3 +121,25 @@ def test_rollout_workspace_and_jacobians_from_activations(params):
         assert np.allclose(A2, A, atol=1e-12) and np.allclose(B2, B, atol=1e-14)
     basis = net.jacobian_basis(net.W_u[:, [0, 2]] * 3.0)  # a subset of inputs, scaled
     assert np.allclose(net.jacobians(ro.phi, basis)[1], 3.0 * B[:, :, [0, 2]], atol=1e-14)
+
+
+def test_observer_recovers_an_input_disturbance_and_survives_a_singular_model(params):
+    from companion.core.estimation import InputDisturbanceObserver
+
+    rng = np.random.default_rng(13)
+    net = random_network(rng)
+    d = np.array([2.0, -1.0, 0.5, 0.2])
+    obs = InputDisturbanceObserver(net, 1.0, np.full(4, 50.0), offset_bound=1.0)
+    x = np.array([0.0, 0.0, 1.0, 0.2, 0.1, 0.0, 0.05, 0.0])
+    for _ in range(30):
+        tau = rng.uniform(-5, 5, 4)
+        obs.applied(x, tau)
+        x = net.step(x, tau + d)
+        obs.update(x)
+    assert np.allclose(obs.d_hat, d, atol=1e-6)
+    from companion.core.dtmodel import NeuralDTModel
+
+    flat = NeuralDTModel(net.T, net.A_bar, net.W_chi, np.zeros_like(net.W_u), net.b, net.W_o, net.c)  # B = 0
+    obs = InputDisturbanceObserver(flat, 0.5, np.full(4, 50.0))
+    obs.applied(x, np.zeros(4))
+    assert np.all(np.isfinite(obs.update(x + 0.01)))

@@ -26,6 +26,7 @@ from companion.core.dynamics import Dynamics
 from companion.core.integrators import rk4_step, substeps
 
 NX, NU, NCHI = 8, 4, 5
+_PI, _TWO_PI = math.pi, 2.0 * math.pi
 
 
 class DTModel(Protocol):
@@ -71,6 +72,7 @@ class NeuralDTModel:
     _W_x: np.ndarray = field(init=False, repr=False, compare=False)
     _M: np.ndarray = field(init=False, repr=False, compare=False)
     _K: np.ndarray = field(init=False, repr=False, compare=False)
+    _K_u: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         eta = self.b.shape[0]
@@ -101,8 +103,10 @@ class NeuralDTModel:
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
         k = self.jacobian_basis()
-        k.setflags(write=False)
-        object.__setattr__(self, "_K", k)
+        k_u = np.ascontiguousarray(k.reshape(eta, NX, NX + NU)[:, :, NX:].reshape(eta, NX * NU))  # B only
+        for name, arr in (("_K", k), ("_K_u", k_u)):
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
 
     @property
     def hidden(self) -> int:
@@ -161,8 +165,14 @@ class NeuralDTModel:
     def step_and_input_jacobian(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """x(k+1) and B = d x(k+1) / d u at one point (the observer needs only these)."""
         x = np.asarray(x, dtype=float)
-        phi = np.tanh(self._pre(x, np.asarray(u, dtype=float)))
-        B = (self.W_o * (1.0 - phi * phi)) @ self.W_u
+        z = self._W_x @ x
+        z += self.W_u @ np.asarray(u, dtype=float)
+        z += self.b
+        psi = float(x[3])
+        if not -_PI <= psi < _PI:  # the network's psi input is wrapped, as in step()
+            z += self.W_chi[:, 0] * (((psi + _PI) % _TWO_PI - _PI) - psi)
+        phi = np.tanh(z)
+        B = ((1.0 - phi * phi) @ self._K_u).reshape(NX, NU)
         return self.A_bar @ x + self.W_o @ phi + self.c, B
 
     def linearize(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -179,9 +189,6 @@ class NeuralDTModel:
         dA_x = np.einsum("nij,nj->ni", A[:, :, 3:8] - self.A_bar[:, 3:8], X[:, 3:8])
         h = phi @ self.W_o.T + self.c - dA_x - np.einsum("nij,nj->ni", B, U)
         return A, B, h
-
-
-_PI, _TWO_PI = math.pi, 2.0 * math.pi
 
 
 class NeuralRollout:

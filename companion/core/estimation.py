@@ -56,9 +56,10 @@ class InputDisturbanceObserver:
             pred, B = self.model.step_and_input_jacobian(x_prev, u_prev)
             err = np.asarray(x, dtype=float) - pred
             err[:3] -= self.offset
-            try:
-                dd = np.linalg.solve(B[4:8], err[4:8])
-            except np.linalg.LinAlgError:
+            from scipy.linalg import lapack  # LAPACK's gesv, as np.linalg.solve, without its wrapper's cost
+
+            _lu, _piv, dd, info = lapack.dgesv(B[4:8], err[4:8])
+            if info != 0:  # singular
                 dd = np.linalg.lstsq(B[4:8], err[4:8], rcond=None)[0]
             if np.isfinite(dd).all():
                 self.d_hat = np.minimum(np.maximum(self.d_hat + self.gain * dd, -self.bound), self.bound)
