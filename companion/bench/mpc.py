@@ -173,6 +173,13 @@ def run(models=("nn1", "nn2"), horizons=HORIZONS, backends=None, phase3_s: float
                     progress(f"peer {name} {model} N={N}")
                 peer_runs.append(run_peer(name, model, N, mission, scenario, backend))
                 note(peer_runs[-1])
+    # Growth with the horizon: each N's fastest median tick over N = 10's fastest (linear growth: N / 10).
+    growth = {}
+    for key, r in best.items():
+        model, n = key.split("/N")
+        base = best.get(f"{model}/N10")
+        if base is not None and int(n) != 10:
+            growth.setdefault(model, {})[n] = r["tick_ms"]["median"] / base["tick_ms"]["median"]
     ratio = {}
     ref = best.get("nn1/N10")
     for p in peer_runs:
@@ -187,6 +194,7 @@ def run(models=("nn1", "nn2"), horizons=HORIZONS, backends=None, phase3_s: float
         "skipped": skipped,
         "peers": peer_runs,
         "ratio_vs": ratio,
+        "growth_vs_N10": growth,
         "fastest": {k: {"backend": v["backend"], "formulation": v["formulation"],
                         "tick_ms_median": v["tick_ms"]["median"]} for k, v in best.items()},
     }
@@ -241,4 +249,7 @@ def format_table(res: dict[str, Any]) -> str:
                      f"{r['rollout_ms']:6.2f} {r['sqp_iterations']['median']:3.0f} {e1:>16} {e3:>16}")
     for name, ratio in res.get("ratio_vs", {}).items():
         lines.append(f"{name}: median tick {ratio:.1f}x ours (NN-1, N = 10, fastest backend)")
+    for model, by_n in res.get("growth_vs_N10", {}).items():
+        lines.append(f"{model}: fastest median tick over N = 10's: "
+                     + ", ".join(f"N = {n}: {g:.1f}x" for n, g in sorted(by_n.items(), key=lambda kv: int(kv[0]))))
     return "\n".join(lines)
