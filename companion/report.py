@@ -116,8 +116,11 @@ def report(tlog_path, out_dir=None, params=None, mission=None, plots: bool = Tru
     for i in range(n_phases):
         spec = mission.phases[i] if mission is not None and i < len(mission.phases) else None
         table_names.append(names.get(i) or (spec.name if spec is not None else f"phase {i + 1}"))
+        said = [r["kind_name"] for r in usable if r["phase"] == i and r.get("kind_name")]
         if spec is not None:
             kinds.append(phase_kind(spec))
+        elif said:  # the records say (a phase that ends in a hold says set-point last: take the first)
+            kinds.append(said[0])
         else:
             sel = phase == i
             kinds.append("setpoint" if sel.any() and _is_setpoint(refs[sel]) else "trajectory")

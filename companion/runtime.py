@@ -1100,7 +1100,8 @@ class Companion:
         res = out.result
         record = tick_record(gcs.ep if gcs is not None else self.ep, sample.t, out.phase, item, self.mode,
                              sample.x, out.reference, self.output.applied(out.tau), out.d_hat, solve_ms,
-                             res.iterations if res is not None else 0, res.status if res is not None else "none")
+                             res.iterations if res is not None else 0, res.status if res is not None else "none",
+                             out.kind)
         if gcs is not None:
             gcs.send(record)
         elif self.tlog is not None:

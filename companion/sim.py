@@ -138,7 +138,7 @@ def simulate(
             )
             if recorder is not None:
                 recorder.tick(t, out.phase, -1, recorder.mode, x, out.reference, cmd, out.d_hat, out.solve_ms,
-                              *rows[-1][-2:])
+                              *rows[-1][-2:], out.kind)
             if progress and k % 50 == 0:
                 progress(t, out.phase_name)
             k += 1

@@ -38,8 +38,11 @@ FIELDS: dict[str, tuple[int, int]] = {
     "iterations": (29, 1), # SQP iterations (QP solves)
     "status": (30, 1),     # STATUS_CODES
     "err_3d": (31, 1),     # |p - p_ref| [m]
+    "kind": (32, 1),       # the phase's kind: 1 trajectory, 2 set-point (0 not said: older records)
 }
-USED = 32  # data[32:] are zero
+USED = 33  # data[33:] are zero
+KIND_CODES = {"trajectory": 1, "setpoint": 2}
+KIND_NAMES = {v: k for k, v in KIND_CODES.items()}
 
 #: SolveResult.status (companion/core/nmpc.py) -> status code; anything else is 4 (failed).
 STATUS_CODES: dict[str, int] = {
@@ -80,7 +83,7 @@ def _encoder(encoder_or_endpoint):
 
 def tick_record(encoder_or_endpoint, t: float, phase: int, item: int, mode: int, x: Sequence[float],
                 ref: Sequence[float], tau: Sequence[float], d_hat: Sequence[float], solve_ms: float,
-                iterations: int, status: str | int | None) -> Message:
+                iterations: int, status: str | int | None, kind: str | None = None) -> Message:
     """The DEBUG_FLOAT_ARRAY of one tick (not yet packed: send it, or :func:`mavlink.pack` it).
 
     ``encoder_or_endpoint``: a :class:`mavlink.Endpoint` or an encoder (:func:`mavlink.encoder`).
@@ -95,6 +98,7 @@ def tick_record(encoder_or_endpoint, t: float, phase: int, item: int, mode: int,
     data[4:12], data[12:20] = xs, rs
     data[20:24], data[24:28] = _vec(tau, 4), _vec(d_hat, 4)
     data[28:32] = [_f32(solve_ms), _f32(iterations), float(code), _f32(err)]
+    data[32] = float(KIND_CODES.get(kind or "", 0))
     tf = _f32(t)
     time_usec = int(round(tf * 1e6)) if tf == tf and 0.0 <= tf < 1.8e13 else 0
     return _encoder(encoder_or_endpoint).debug_float_array_encode(
@@ -126,8 +130,9 @@ def decode_tick_record(msg: Message) -> dict[str, Any] | None:
     rec: dict[str, Any] = {}
     for name, (i, n) in FIELDS.items():
         rec[name] = data[i] if n == 1 else data[i:i + n]
-    for name in ("phase", "item", "mode", "iterations", "status"):
+    for name in ("phase", "item", "mode", "iterations", "status", "kind"):
         rec[name] = _int(rec[name])
+    rec["kind_name"] = KIND_NAMES.get(rec["kind"])
     rec["status_name"] = STATUS_NAMES.get(rec["status"], "failed")
     rec["time_usec"] = int(msg.time_usec)
     if msg.time_usec:
