@@ -343,6 +343,7 @@ class Companion:
         self.mode = MODE_MANUAL
         self._has_plan = False  # the autopilot has a mission or hold to fly in the current mode
         self._flying_items = False  # AUTO on the uploaded mission (its items are reported)
+        self._in_mission = False  # a mission is being flown (not one of our own holds)
         self.mission_state = 0
         self._requests: deque = deque()  # run by the control loop at its next tick boundary
         self._setpoints: deque = deque()
@@ -848,6 +849,7 @@ class Companion:
         x = sample.x
         self._stream = None
         self._flying_items = False
+        self._in_mission = False
         if mode == MODE_MANUAL:
             self._has_plan = False
             self._save_flight()
@@ -855,6 +857,7 @@ class Companion:
         if mode == MODE_AUTO and mission is not None:
             self.ap.set_mission(mission)
             self._flying_items = self.tunables.mission_file == 0
+            self._in_mission = True
             self.mission_state = mav.MISSION_STATE_ACTIVE
             self.statustext(f"mission {mission.name} started", mav.MAV_SEVERITY_NOTICE)
         elif mode == MODE_SURFACE:
@@ -894,6 +897,7 @@ class Companion:
         failed = self.ap.runner.failed
         self.mission_state = mav.MISSION_STATE_COMPLETE
         self._flying_items = False
+        self._in_mission = False
         self.statustext("mission failed: holding position" if failed else "mission complete: holding position",
                         mav.MAV_SEVERITY_WARNING if failed else mav.MAV_SEVERITY_NOTICE)
         self.ap.set_mission(self._hold("hold", sample.x[:3]))
@@ -924,6 +928,7 @@ class Companion:
                 self.exit_on_complete = True
                 self.mode = MODE_AUTO
                 self._has_plan = True
+                self._in_mission = True
                 self.mission_state = mav.MISSION_STATE_ACTIVE
                 self.statustext(f"mission {self.ap.runner.mission.name} started", mav.MAV_SEVERITY_NOTICE)
             self._fly(max_wall_s)
@@ -1068,6 +1073,8 @@ class Companion:
                     gcs.missions.item_reached(ev.item)
                     self.statustext(f"reached item {ev.item} at t={ev.t:.1f}s", mav.MAV_SEVERITY_INFO)
                 continue
+            if not self._in_mission:
+                continue  # our own holds (POSHOLD, GUIDED, after a mission) have no phases to report
             self.statustext(*phase_event_text(ev.index, ev.name, ev.kind, ev.t, ev.reason))
             if ev.kind == "completed" and ev.index >= 0 and not self._flying_items and gcs is not None \
                     and self.mode == MODE_AUTO:
@@ -1098,7 +1105,8 @@ class Companion:
             gcs.send(position_target_message(gcs.ep, t_ms, out.reference))
         item = gcs.missions.current if gcs is not None and self.mode == MODE_AUTO else -1
         res = out.result
-        record = tick_record(gcs.ep if gcs is not None else self.ep, sample.t, out.phase, item, self.mode,
+        phase = out.phase if self._in_mission else -1  # -1: not in a mission phase (a hold)
+        record = tick_record(gcs.ep if gcs is not None else self.ep, sample.t, phase, item, self.mode,
                              sample.x, out.reference, self.output.applied(out.tau), out.d_hat, solve_ms,
                              res.iterations if res is not None else 0, res.status if res is not None else "none",
                              out.kind)
