@@ -22,6 +22,7 @@ and applied at its next tick boundary.
 from __future__ import annotations
 
 import concurrent.futures
+import copy
 import math
 import time
 from collections import defaultdict
@@ -233,7 +234,7 @@ class GroundLink:
                 return
             self._relay_last[key] = rx.rx_time
         try:
-            self.ep.send(msg)
+            self.ep.send(copy.copy(msg))  # re-packing rewrites the header: not the vehicle link's object
             self.counters.relayed += 1
         except Exception:  # noqa: BLE001 - a message we cannot re-pack is dropped, not fatal
             pass
