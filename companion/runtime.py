@@ -898,6 +898,9 @@ class Companion:
         self.mission_state = mav.MISSION_STATE_COMPLETE
         self._flying_items = False
         self._in_mission = False
+        if self.gcs is not None:  # AUTO again flies it from the start
+            self.gcs.missions.current = 0
+            self._save_mission(self.gcs.missions.items, 0)
         self.statustext("mission failed: holding position" if failed else "mission complete: holding position",
                         mav.MAV_SEVERITY_WARNING if failed else mav.MAV_SEVERITY_NOTICE)
         self.ap.set_mission(self._hold("hold", sample.x[:3]))

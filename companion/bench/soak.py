@@ -84,7 +84,7 @@ def soak(hours: float = 2.0, model: str = "nn1", progress=None) -> dict[str, Any
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         mission = work / "soak.toml"
-        mission.write_text(MISSION.format(orbit_s=max(60.0, sim_s - 330.0)))
+        mission.write_text(MISSION.format(orbit_s=max(60.0, sim_s - 150.0)))  # hold, descent, transit: ~150 s
         scenario = work / "soak-scenario.toml"
         scenario.write_text(SCENARIO.format(fail_at=sim_s / 2))
         summary_path = work / "summary.json"
