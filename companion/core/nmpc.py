@@ -496,8 +496,7 @@ class _CondensedQP:
             raise QPError("no solution (infeasible or not converged)", self.problem(lb, ub), "daqp")
         x = np.asarray(x, dtype=float)
         gx = self.Gv @ x
-        excess = max(float((lb - x).max()), float((x - ub).max()), float((gx - bu[n:]).max()),
-                     float((bl[n:] - gx).max()))
+        excess = max(float(_max(lb - x)), float(_max(x - ub)), float(_max(gx - bu[n:])), float(_max(bl[n:] - gx)))
         if not excess <= FEASIBILITY_TOL:  # also NaN
             raise QPError(f"returned a point that violates the constraints by {excess:.2e}", self.problem(lb, ub),
                           "daqp")
