@@ -219,7 +219,8 @@ def test_sparse_and_condensed_ticks_agree(nn2, params, case):
         from dataclasses import replace
 
         mpc = NNSQP(nn2, params, replace(settings, formulation=formulation, qp_backend=backend))
-        res = [mpc.solve(x0, ref, d) for _ in range(3)]  # warm-started ticks reuse the kept buffers
+        # Warm-started ticks reuse the kept buffers and the kept PIQP solver; R changes between them.
+        res = [mpc.solve(x0, ref, d, kind) for kind in ("trajectory", "setpoint", "trajectory", "trajectory")]
         plans.append(np.array([r.plan for r in res]))
         assert all(r.qp_failures == 0 for r in res)
         if case == "speed-limit":  # the velocity bounds are what holds the plan back

@@ -540,6 +540,7 @@ class _SparseQP:
         self.b = np.zeros(n_x)
         self.lb = np.full(n, -np.inf)
         self.ub = np.full(n, np.inf)
+        self._h_sent = np.zeros(n)  # the Hessian diagonal PIQP has
         self._piqp = None
         self._changed = True
 
@@ -584,9 +585,13 @@ class _SparseQP:
                 for k, v in PIQP_SETTINGS.items():
                     setattr(solver.settings, k, v)
                 solver.setup(self.P, self.c, self.Aeq, self.b, None, None, None, self.lb, self.ub)
+                self._h_sent[:] = self.P.data
                 self._piqp = solver
             elif self._changed:
-                self._piqp.update(P=self.P, c=self.c, A=self.Aeq, x_l=self.lb, x_u=self.ub)
+                new_p = not np.array_equal(self.P.data, self._h_sent)  # only r or restoration changes it
+                self._piqp.update(P=self.P if new_p else None, c=self.c, A=self.Aeq, x_l=self.lb, x_u=self.ub)
+                if new_p:
+                    self._h_sent[:] = self.P.data
             else:
                 self._piqp.update(x_l=self.lb, x_u=self.ub)
             self._changed = False
