@@ -280,6 +280,26 @@ def start_sitl(args: list[str], env: dict[str, str] | None = None, timeout_s: fl
     raise RuntimeError("sitl did not report ready")
 
 
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that was free a moment ago (for a listener started next)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def rss_mb(pid: int) -> float | None:
+    """A process's resident memory [MB] from /proc (None if it is gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
 def stop_process(proc: subprocess.Popen | None, timeout_s: float = 10.0) -> None:
     if proc is None or proc.poll() is not None:
         return

@@ -7,7 +7,6 @@ from __future__ import annotations
 import queue
 import re
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -18,18 +17,12 @@ import pytest
 
 from companion.config import CONFIG_DIR
 from companion.link.mavlink import read_tlog
-from companion.process import start_sitl, stop_process
+from companion.process import free_udp_port, start_sitl, stop_process
 
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).parent / "mavproxy.py")
 WAYPOINTS = CONFIG_DIR / "missions" / "harbour.waypoints"
 
 pytestmark = pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="MAVProxy not installed")
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Console:

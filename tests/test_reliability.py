@@ -3,10 +3,6 @@ restarts (its clock resets), and the companion itself killed with SIGKILL mid-mi
 
 from __future__ import annotations
 
-import json
-import signal
-import subprocess
-import sys
 import threading
 import time
 
@@ -16,13 +12,11 @@ from companion.config import CONFIG_DIR, load_controller, load_mission, load_veh
 from companion.core.autopilot import Autopilot
 from companion.ground import GcsConfig
 from companion.link.gcs_client import GcsClient
-from companion.link.mavlink import mav, read_tlog
-from companion.process import start_sitl, stop_process
+from companion.link.mavlink import mav
 from companion.runtime import SOLVER_SAFE_AFTER, Companion, CompanionConfig
 from companion.sim import load_dt_model
 from tests.sitl_helpers import sitl_thread
 from tests.test_companion_sitl import mission_file
-from tests.test_mavproxy import free_udp_port
 
 WAYPOINTS = CONFIG_DIR / "missions" / "harbour.waypoints"
 
@@ -138,44 +132,17 @@ def _local_items():
     return [item(0), item(1, x=6.0, z=2.0), item(2, x=6.0, y=6.0, z=2.0), item(3, x=0.0, y=6.0, z=3.0)]
 
 
-def test_sigkill_mid_mission_and_restart_resumes_with_no_item_lost(tmp_path):
-    """SIGKILL the companion mid-mission; restarted with the same state dir it resumes the mission at the
-    item in progress (the vehicle is still armed), and every item is reached."""
-    gcs_port = free_udp_port()
-    sitl, (host, port) = start_sitl(["--scenario", "nominal", "--lockstep"])
-    state = tmp_path / "state"
-    run = [sys.executable, "-m", "companion.cli", "run", "--vehicle", f"{host}:{port}", "--model", "nn1",
-           "--lockstep", "--gcs", f"127.0.0.1:{gcs_port}", "--state-dir", str(state), "--quiet"]
-    comp = comp2 = None
-    reached: list[int] = []
-    try:
-        comp = subprocess.Popen(run + ["--tlog", str(tmp_path / "a.tlog")], stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL, start_new_session=True)
-        with GcsClient(listen=f"127.0.0.1:{gcs_port}") as gcs:
-            gcs.connect(30)
-            gcs.upload(__import__("companion.link.gcs_client", fromlist=["load_wpl"]).load_wpl(WAYPOINTS))
-            gcs.start()
-            end = time.monotonic() + 120
-            while 3 not in reached and time.monotonic() < end:  # kill it while item 4 is in progress
-                for msg in gcs._recv(time.monotonic() + 0.2):
-                    if msg.get_type() == "MISSION_ITEM_REACHED":
-                        reached.append(int(msg.seq))
-            assert 3 in reached, reached
-            comp.send_signal(signal.SIGKILL)
-            comp.wait(timeout=10)
-            saved = json.loads((state / "flight.json").read_text())["data"]
-            assert saved["flying"] and saved["current"] == 4
-            comp2 = subprocess.Popen(run + ["--tlog", str(tmp_path / "b.tlog")], stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.DEVNULL, start_new_session=True)
-            done = gcs.follow(240, reached.append)
-        assert done
-        texts = [m.text for _, m in read_tlog(tmp_path / "b.tlog") if m.get_type() == "STATUSTEXT"]
-        assert any("resumed at item 4" in t for t in texts), texts
-        assert sorted(set(reached)) == [1, 2, 3, 4, 5]  # no item lost
-    finally:
-        stop_process(comp)
-        stop_process(comp2)
-        stop_process(sitl)
+def test_sigkill_mid_mission_and_restart_resumes_with_no_item_lost():
+    """SIGKILL the companion just after item 3; restarted with the same state dir it resumes the mission at
+    the item in progress (the vehicle is still armed), and every item is reached (bench/restart.py)."""
+    from companion.bench.restart import restart_check
+
+    res = restart_check(kill_after=3)
+    assert "error" not in res, res
+    saved = res["saved_at_kill"]
+    assert saved["flying"] and saved["current"] == 4  # what was on disk when it died
+    assert res["resumed"] and res["resumed_at_item"] == 4 and res["completed"]
+    assert res["items_lost"] == 0 and sorted(set(res["reached"])) == [1, 2, 3, 4, 5]
 
 
 def test_state_only_from_the_vehicle(tmp_path):

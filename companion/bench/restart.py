@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import re
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -22,24 +21,20 @@ from typing import Any
 from companion.config import CONFIG_DIR
 from companion.link.gcs_client import GcsClient, load_wpl
 from companion.link.mavlink import read_tlog
-from companion.process import start_sitl, stop_process
+from companion.persist import load_json
+from companion.process import free_udp_port, start_sitl, stop_process
 
 WAYPOINTS = CONFIG_DIR / "missions" / "harbour.waypoints"
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def restart_check(kill_after: int = 3, model: str = "nn1", timeout_s: float = 300.0) -> dict[str, Any]:
     items = load_wpl(WAYPOINTS)
     expected = list(range(1, len(items)))
-    gcs_port = _free_udp_port()
+    gcs_port = free_udp_port()
     wall0 = time.monotonic()
     reached: list[int] = []
     resumed_at = None
+    saved = None
     error = None
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
@@ -62,6 +57,7 @@ def restart_check(kill_after: int = 3, model: str = "nn1", timeout_s: float = 30
                 first.send_signal(signal.SIGKILL)
                 first.wait(timeout=10)
                 killed_at = time.monotonic() - wall0
+                saved = load_json(work / "state" / "flight.json")  # what the second life starts from
                 second = subprocess.Popen(run + ["--tlog", str(work / "b.tlog")], stdout=subprocess.DEVNULL,
                                           stderr=subprocess.DEVNULL, start_new_session=True)
                 completed = gcs.follow(timeout_s, reached.append)
@@ -81,7 +77,8 @@ def restart_check(kill_after: int = 3, model: str = "nn1", timeout_s: float = 30
     lost = [i for i in expected if i not in reached]
     out = {"resumed": resumed_at is not None and completed, "items_lost": len(lost), "items": len(expected),
            "killed_after_item": kill_after, "resumed_at_item": resumed_at, "completed": bool(completed),
-           "reached": reached, "killed_at_wall_s": None if killed_at is None else round(killed_at, 1),
+           "reached": reached, "saved_at_kill": saved,
+           "killed_at_wall_s": None if killed_at is None else round(killed_at, 1),
            "wall_s": round(time.monotonic() - wall0, 1)}
     if error:
         out["error"] = error

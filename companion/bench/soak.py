@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from companion.process import start_sitl, stop_process
+from companion.process import rss_mb, start_sitl, stop_process
 
 LINK = ["--link-loss", "0.01", "--link-dup", "0.01", "--link-reorder", "0.01", "--link-seed", "11",
         "--lockstep-wait-s", "0.05"]
@@ -68,16 +68,6 @@ start_s = {fail_at}
 """
 
 
-def _rss_mb(pid: int) -> float | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        return None
-    return None
-
-
 def soak(hours: float = 2.0, model: str = "nn1", progress=None) -> dict[str, Any]:
     say = progress or (lambda _t: None)
     sim_s = hours * 3600.0
@@ -103,7 +93,7 @@ def soak(hours: float = 2.0, model: str = "nn1", progress=None) -> dict[str, Any
                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
             next_say = 0.0
             while comp.poll() is None:
-                rss = _rss_mb(comp.pid)
+                rss = rss_mb(comp.pid)
                 if rss is not None:
                     samples.append((time.monotonic() - wall0, rss))
                 if sitl.poll() is not None:

@@ -15,17 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from companion.process import start_sitl, stop_process
-
-
-def _rss_mb(pid: int) -> float | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        return None
-    return None
+from companion.process import rss_mb, start_sitl, stop_process
 
 
 def run(model: str = "nn2", fly_s: float = 8.0) -> dict[str, Any]:
@@ -40,7 +30,7 @@ def run(model: str = "nn2", fly_s: float = 8.0) -> dict[str, Any]:
                                      "--state-dir", str(Path(tmp) / "state")],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             time.sleep(fly_s)
-            rss = _rss_mb(comp.pid)
+            rss = rss_mb(comp.pid)
         finally:
             stop_process(comp)
             stop_process(sitl)
