@@ -79,7 +79,7 @@ def test_override_needs_arming_gcs_id_and_expires():
             c.override(np.array([0.5, 0, 0, 0]))
             out = c.wait("SERVO_OUTPUT_RAW", pred=lambda m: m.servo1_raw == 1700)
             assert out is not None
-            t_cmd = v.t
+            t_cmd = v.demand_t_us * 1e-6  # when the vehicle took it (reading v.t here lags under load)
             # No refresh: after RC_OVERRIDE_TIME (3 s of vehicle time) the demand lapses to neutral.
             out = c.wait("SERVO_OUTPUT_RAW", timeout=3.0, pred=lambda m: m.servo1_raw == 1500)
             assert out is not None
