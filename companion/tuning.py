@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 
 from companion.core.nmpc import NMPCSettings
 from companion.core.plan import PlanLimits
-from companion.core.qp import available_backends
+from companion.core.qp import controller_backends
 from companion.link.output import OUTPUTS
 from companion.link.params import ParamSpec, ParamTable
 
@@ -37,7 +37,7 @@ class Tunables:
 def param_specs(t: Tunables, speed_max: float, missions: list[str]) -> list[ParamSpec]:
     """The parameter table for ``t`` (its values are the defaults)."""
     n = t.nmpc
-    backends = available_backends()
+    backends = controller_backends()
     qp_index = backends.index(n.qp_backend) if n.qp_backend in backends else 0
     return [
         ParamSpec("NMPC_HORIZON", n.horizon, 1, 160, True, "prediction horizon N [steps of T]"),
@@ -74,7 +74,7 @@ def apply(values: dict[str, float], t: Tunables) -> Tunables:
     q[0:3] = [values["NMPC_Q_POS"]] * 3
     q[3] = values["NMPC_Q_YAW"]
     q[4:8] = [values["NMPC_Q_VEL"]] * 4
-    backends = available_backends()
+    backends = controller_backends()
     nmpc = replace(
         n,
         horizon=int(values["NMPC_HORIZON"]),

@@ -3,7 +3,7 @@ import pytest
 
 from companion.config import load_controller, load_mission
 from companion.core.nmpc import NNSQP, NMPCSettings, condense
-from companion.core.qp import QPProblem, available_backends, solve
+from companion.core.qp import QPProblem, available_backends, controller_backends, solve
 from companion.models_io import MODELS_DIR, load_model
 from companion.sim import simulate
 from tests.conftest import random_states
@@ -197,9 +197,14 @@ def test_qp_answer_that_breaks_a_constraint_is_refused():
 
 
 @pytest.mark.parametrize("case", ["tracking", "restoring", "speed-limit"])
-def test_sparse_and_condensed_ticks_agree(nn2, params, case):
-    """The banded QP (kept CSC, PIQP kept between QPs) and the condensed one (DAQP on kept arrays) are
-    the same problem: the same plan, also where the velocity bounds and the trust region are active."""
+def test_sparse_and_condensed_ticks_agree(nn2, params, case, monkeypatch):
+    """The banded QP (kept CSC, PIQP kept between QPs; or HPIPM by stage) and the condensed one (DAQP on
+    kept arrays) are the same problem: the same plan, also where the velocity bounds and the trust
+    region are active. HPIPM runs at tight tolerances here; its defaults are checked in test_hpipm."""
+    from companion.core import hpipm
+
+    monkeypatch.setattr(hpipm, "SETTINGS", dict(hpipm.SETTINGS, mode="balance", tol_stat=1e-10, tol_eq=1e-12,
+                                                 tol_ineq=1e-12, tol_comp=1e-12))
     if "piqp" not in available_backends():
         pytest.skip("piqp not installed")
     settings = load_controller("nn2").nmpc
@@ -213,8 +218,9 @@ def test_sparse_and_condensed_ticks_agree(nn2, params, case):
         ref[:, 1] = 0.4 * 0.25 * np.arange(1, 11)
         d = np.array([0.0, 5.0, 0.0, 0.0])
     plans = []
-    for formulation, backend in (("condensed", "daqp"), ("sparse", "piqp"), ("condensed", "quadprog")):
-        if backend not in available_backends():
+    for formulation, backend in (("condensed", "daqp"), ("sparse", "piqp"), ("condensed", "quadprog"),
+                                 ("sparse", "hpipm")):
+        if backend not in controller_backends():
             continue
         from dataclasses import replace
 

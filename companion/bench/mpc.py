@@ -19,7 +19,7 @@ import numpy as np
 
 from companion.config import load_mission
 from companion.core.mission import Mission
-from companion.core.qp import available_backends
+from companion.core.qp import controller_backends
 from companion.sim import simulate
 
 HORIZONS = (10, 20, 40, 80, 160)
@@ -42,7 +42,7 @@ def _stats(values: list[float]) -> dict[str, float]:
             "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
-SPARSE_CAPABLE = ("piqp", "osqp", "clarabel", "proxqp", "highs")
+SPARSE_CAPABLE = ("piqp", "osqp", "clarabel", "proxqp", "highs", "hpipm")
 DENSE_SOLVERS = ("daqp", "quadprog")
 #: Beyond this N the condensed (dense) QP goes to the dense solvers only: the sparse solvers on a dense
 #: N^2 problem took 0.35 s per tick at N = 80 (clarabel, NN-1) and would take hours over the matrix.
@@ -125,7 +125,7 @@ def run_peer(name: str, model: str, horizon: int, mission: Mission, scenario: st
 def run(models=("nn1", "nn2"), horizons=HORIZONS, backends=None, phase3_s: float = 120.0,
         scenario: str = "disturbed", formulations=("condensed", "sparse"), peers=("rk4-sqp", "casadi-ipopt"),
         peer_horizons=(10,), progress=None, phase1_s: float | None = None) -> dict[str, Any]:
-    backends = tuple(backends or available_backends())
+    backends = tuple(backends or controller_backends())
     mission = bench_mission(phase3_s, phase1_s)
     runs: list[dict[str, Any]] = []
     skipped: list[dict[str, Any]] = []

@@ -29,7 +29,7 @@ from functools import lru_cache
 import numpy as np
 
 from companion.core.dtmodel import NX, DTModel, NeuralDTModel
-from companion.core.qp import FEASIBILITY_TOL, QPError, QPProblem, check_backend, solve
+from companion.core.qp import FEASIBILITY_TOL, STRUCTURED, QPError, QPProblem, check_backend, scale_variables, solve
 from companion.core.vehicle import VehicleParams
 
 FEAS_TOL = 1e-9
@@ -92,6 +92,9 @@ class NMPCSettings:
         check_backend(self.qp_backend)
         if self.formulation not in FORMULATIONS:
             raise ValueError(f"formulation must be one of {', '.join(FORMULATIONS)}, got {self.formulation!r}")
+        if self.qp_backend in STRUCTURED and self.formulation != "sparse":
+            raise ValueError(f"QP backend {self.qp_backend} solves the sparse formulation only (formulation = "
+                             f"\"sparse\"), got {self.formulation!r}")
 
 
 @dataclass
@@ -437,7 +440,10 @@ class _Workspace:
         self.steps = np.arange(N + 1, dtype=float)[:, None]
         predictor = _NeuralPredictor if isinstance(model, NeuralDTModel) else _GenericPredictor
         self.pred = predictor(model, N, act, self.lim)
-        qp = _SparseQP if settings.formulation == "sparse" else _CondensedQP
+        if settings.formulation == "condensed":
+            qp = _CondensedQP
+        else:
+            qp = _HpipmQP if settings.qp_backend == "hpipm" else _SparseQP
         self.qp = qp(N, self.m, self.q_flat, self.scale, settings.qp_backend)
 
 
@@ -615,6 +621,77 @@ class _SparseQP:
         return x[self.iy]
 
 
+class _HpipmQP:
+    """The sparse QP handed to HPIPM by stage (companion.core.hpipm): a Riccati recursion per
+    interior-point iteration, so the cost of a QP grows linearly in N.
+
+    Stage i's input is y_i, its state dX(i) (none at i = 0); the Hessian is diagonal, the velocity bounds
+    are bounds on dX. Only what changed is copied in: the dynamics and gradients per linearisation, the
+    diagonals when r or the restoration step changes them, the bounds per QP.
+    """
+
+    def __init__(self, N: int, m: int, q_flat: np.ndarray, scale: np.ndarray, backend: str) -> None:
+        from companion.core.hpipm import StageQP
+
+        self.N, self.m, self.backend = N, m, backend
+        self.q_flat, self.scale, self.scale2 = q_flat, scale, scale * scale
+        self.h = StageQP(N, m, NX, np.arange(4, 8))
+        self._hess_sent = None  # (Qd, Rd) HPIPM has
+        self._args = None
+
+    def build(self, A, Bs, err, r, du_ref, xv, allowed, restore_mask, gap) -> None:
+        h, N, m = self.h, self.N, self.m
+        np.copyto(h.Bt, Bs.transpose(0, 2, 1))
+        np.copyto(h.At[1:], A[1:].transpose(0, 2, 1))
+        Qd, Rd = h.Qd, h.Rd
+        if restore_mask is not None:
+            Rd[:] = (RESTORE_REG * self.scale2).reshape(N, m)
+            Qd[:] = RESTORE_REG
+            qv = np.zeros(4 * N)
+            Qd[:, 4:8] = np.where(restore_mask, 1.0, RESTORE_REG).reshape(N, 4)
+            qv[restore_mask] = -gap[restore_mask]
+            h.q[:] = 0.0
+            h.q[:, 4:8] = qv.reshape(N, 4)
+            h.r[:] = 0.0
+        else:
+            Rd[:] = (r * self.scale2).reshape(N, m)
+            Qd[:] = self.q_flat.reshape(N, NX)
+            np.multiply(self.q_flat, err, out=h.q.reshape(-1))
+            np.multiply(r * self.scale, du_ref, out=h.r.reshape(-1))
+        np.subtract(-allowed, xv, out=h.lbx.reshape(-1))
+        np.subtract(allowed, xv, out=h.ubx.reshape(-1))
+        sent = self._hess_sent
+        new_h = sent is None or not (np.array_equal(sent[0], Qd) and np.array_equal(sent[1], Rd))
+        h.load(hessian=new_h)
+        if new_h:
+            self._hess_sent = (Qd.copy(), Rd.copy())
+        self._args = (A, Bs, err, r, du_ref, xv, allowed, restore_mask, gap)
+
+    def problem(self, lb: np.ndarray, ub: np.ndarray) -> QPProblem:
+        """The QP HPIPM was given, as a plain sparse problem in (y, dX) (for errors and tests)."""
+        return sparse_step_qp(*self._args, self.q_flat, self.scale, lb, ub)
+
+    def solve(self, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
+        h = self.h
+        np.copyto(h.lbu.reshape(-1), lb)
+        np.copyto(h.ubu.reshape(-1), ub)
+        try:
+            h.load_bounds()
+            u, x = h.solve()
+        except Exception as exc:  # noqa: BLE001
+            raise QPError(f"raised {type(exc).__name__}: {exc}", self.problem(lb, ub), "hpipm") from exc
+        if h.status != "success":
+            raise QPError(f"no solution ({h.status} after {h.iterations} iterations)", self.problem(lb, ub), "hpipm")
+        y = u.ravel().copy()
+        xv_step = x[:, 4:8].ravel()
+        excess = max(float(_max(lb - y)), float(_max(y - ub)), float(_max(h.lbx.ravel() - xv_step)),
+                     float(_max(xv_step - h.ubx.ravel())))
+        if not excess <= FEASIBILITY_TOL:  # also NaN
+            raise QPError(f"returned a point that violates the constraints by {excess:.2e}", self.problem(lb, ub),
+                          "hpipm")
+        return y
+
+
 #: PIQP's settings for the kept solver. Its Ruiz equilibration (10 passes per update, an eighth of a QP at
 #: N = 160) is skipped: the variables are already in units of order one. Its multistage KKT backend
 #: was tried and hit its iteration limit on 5 % of the N = 160 QPs (NN-1), where the default LDL' never did.
@@ -694,6 +771,15 @@ def build_sparse_qp(A, B, err, q_flat, r, du_ref, xv, allowed, restore_mask, gap
     lb, ub = np.full(n_u + n_x, -np.inf), np.full(n_u + n_x, np.inf)
     lb[n_u + vel], ub[n_u + vel] = -allowed - xv, allowed - xv
     return QPProblem(P=P, q=q, A=Aeq, b=np.zeros(n_x), lb=lb, ub=ub)
+
+
+def sparse_step_qp(A, Bs, err, r, du_ref, xv, allowed, restore_mask, gap, q_flat, scale, lb, ub) -> QPProblem:
+    """The sparse QP in the SQP's variables: y = dU / tau_max (``Bs`` = B tau_max) and dX, with
+    lb <= y <= ub; :func:`build_sparse_qp` in physical units, scaled by :func:`scale_variables`."""
+    m = Bs.shape[2]
+    base = build_sparse_qp(A, Bs / scale[:m], err, q_flat, r, du_ref, xv, allowed, restore_mask, gap)
+    d = np.concatenate([scale, np.ones(len(q_flat))])
+    return scale_variables(with_input_bounds(base, lb * scale, ub * scale), d)
 
 
 def with_input_bounds(base: QPProblem, lb_u: np.ndarray, ub_u: np.ndarray) -> QPProblem:

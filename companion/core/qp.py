@@ -102,11 +102,31 @@ def available_backends() -> tuple[str, ...]:
     return tuple(name for name in PREFERRED if name in installed)
 
 
+#: Backends the controller calls itself on the sparse formulation's stage structure, not through
+#: qpsolvers (companion.core.hpipm: a Riccati recursion per interior-point iteration).
+STRUCTURED = ("hpipm",)
+
+
+@lru_cache(maxsize=1)
+def structured_backends() -> tuple[str, ...]:
+    from companion.core import hpipm
+
+    return ("hpipm",) if hpipm.available() else ()
+
+
+def controller_backends() -> tuple[str, ...]:
+    """Every backend the NMPC can use: the qpsolvers ones, then the structured ones (sparse only)."""
+    return available_backends() + structured_backends()
+
+
 def check_backend(name: str) -> str:
-    """The qpsolvers name of an installed backend, or a ValueError listing the installed ones."""
+    """The name of an installed backend (qpsolvers or structured), or a ValueError listing them."""
     name = ALIASES.get(name, name)
-    if name not in available_backends():
-        raise ValueError(f"unknown or uninstalled QP backend {name!r}; installed: {', '.join(available_backends())}")
+    if name not in controller_backends():
+        hint = ("" if name not in STRUCTURED else
+                f" ({name} needs its library: install the 'fast' extra, or set COMPANION_HPIPM_LIB)")
+        raise ValueError(f"unknown or uninstalled QP backend {name!r}{hint}; installed: "
+                         f"{', '.join(controller_backends())}")
     return name
 
 
