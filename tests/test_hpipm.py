@@ -151,3 +151,23 @@ def test_parameter_table_offers_it_and_refuses_it_condensed():
     assert refusal is not None and "sparse formulation only" in refusal
     assert table.set("NMPC_FORM", 1.0) is None
     assert table.set("NMPC_QP", float(index)) is None
+
+
+def test_direct_memory_writes_match_the_per_stage_calls(nn2, params):
+    """The numpy writes into HPIPM's memory (found once, checked against its getters) and the
+    library's own per-stage setters and getters give the same QP and the same answer, bit for bit."""
+    rng = np.random.default_rng(5)
+    args, q_flat, scale, lb, ub = _stage_qp_case(nn2, params, rng)
+    answers = []
+    for direct in (True, False):
+        qp = _HpipmQP(12, 4, q_flat, scale, "hpipm")
+        if not direct:
+            qp.h = hpipm.StageQP(12, 4, 8, np.arange(4, 8), direct=False)
+        assert qp.h.direct is direct
+        qp.build(*args)
+        answers.append(qp.solve(lb, ub))
+        answers.append(qp.solve(lb * 0.5, ub * 0.5))  # new bounds only
+        qp.build(args[0], args[1], args[2], 1e-2, *args[4:])  # another R: the Hessian rewritten
+        answers.append(qp.solve(lb, ub))
+    for a, b in zip(answers[:3], answers[3:]):
+        assert np.array_equal(a, b)

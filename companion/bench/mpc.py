@@ -19,7 +19,7 @@ import numpy as np
 
 from companion.config import load_mission
 from companion.core.mission import Mission
-from companion.core.qp import controller_backends
+from companion.core.qp import STRUCTURED, controller_backends
 from companion.sim import simulate
 
 HORIZONS = (10, 20, 40, 80, 160)
@@ -140,6 +140,8 @@ def run(models=("nn1", "nn2"), horizons=HORIZONS, backends=None, phase3_s: float
             for formulation in formulations:
                 for backend in backends:
                     if formulation == "sparse" and backend not in SPARSE_CAPABLE:
+                        continue
+                    if formulation == "condensed" and backend in STRUCTURED:  # stage-structured: sparse only
                         continue
                     if (formulation == "condensed" and backend not in DENSE_SOLVERS
                             and N > CONDENSED_SPARSE_SOLVER_MAX_N):

@@ -194,23 +194,29 @@ class NeuralDTModel:
 class NeuralRollout:
     """Rollouts of one horizon into one buffer, keeping the hidden layer's activations.
 
-    The SQP's hot path: each step is two small products and a tanh written in place (no allocation
-    per step). Row k of the buffer is [x(k), tanh(z(k)), 1], so x(k+1) = [A_bar W_o c] row k. After
-    :meth:`run`, :attr:`X` holds the states (N+1, 8) and :attr:`phi` the activations (N, eta) that
-    :meth:`NeuralDTModel.jacobians` turns into the linearisation along the rollout. Both are views of
-    the buffer, overwritten by the next run.
+    The SQP's hot path: three numpy calls a step, written in place (no allocation per step). Row k of
+    the buffer is [x(k), zu(k), tanh(z(k)), 1], so z(k) = [W_x I] [x(k); zu(k)] and x(k+1) =
+    [A_bar 0 W_o c] row k. After :meth:`run`, :attr:`X` holds the states (N+1, 8) and :attr:`phi` the
+    activations (N, eta) that :meth:`NeuralDTModel.jacobians` turns into the linearisation along the
+    rollout. Both are views of the buffer, overwritten by the next run.
     """
 
     def __init__(self, model: NeuralDTModel, horizon: int) -> None:
         eta = model.hidden
         self.model = model
         self.horizon = horizon
-        self._V = np.zeros((horizon + 1, NX + eta + 1))
+        zu0, phi0 = NX, NX + eta  # column offsets of zu and phi in a row
+        self._V = np.zeros((horizon + 1, NX + 2 * eta + 1))
         self._V[:, -1] = 1.0
         self.X = self._V[:, :NX]
-        self.phi = self._V[:horizon, NX:NX + eta]
+        self.ZU = self._V[:horizon, zu0:phi0]
+        self.phi = self._V[:horizon, phi0:phi0 + eta]
+        self._w_z = np.ascontiguousarray(np.hstack([model._W_x, np.eye(eta)]))  # noqa: SLF001
+        m = model._M  # noqa: SLF001 - [A_bar W_o c]
+        self._w_out = np.ascontiguousarray(np.hstack([m[:, :NX], np.zeros((NX, eta)), m[:, NX:]]))
+        self._xz = [self._V[k, :phi0] for k in range(horizon + 1)]
         self._x = [self._V[k, :NX] for k in range(horizon + 1)]
-        self._h = [self._V[k, NX:NX + eta] for k in range(horizon)]
+        self._h = [self._V[k, phi0:phi0 + eta] for k in range(horizon)]
         self._v = [self._V[k] for k in range(horizon)]
         self._w_psi = np.ascontiguousarray(model.W_chi[:, 0])
 
@@ -219,19 +225,18 @@ class NeuralRollout:
 
         The network's psi input is wrapped to [-pi, pi) as in :meth:`NeuralDTModel.step`.
         """
-        m = self.model
-        w_x, w_out, w_psi = m._W_x, m._M, self._w_psi
-        xs, hs, vs = self._x, self._h, self._v
+        w_z, w_out, w_psi = self._w_z, self._w_out, self._w_psi
+        xz, xs, hs, vs = self._xz, self._x, self._h, self._v
         dot, tanh = np.dot, np.tanh
+        self.ZU[:] = zu
         xs[0][:] = x0
         for k in range(self.horizon):
-            xk = xs[k]
-            z = dot(w_x, xk)
-            z += zu[k]
-            psi = float(xk[3])
+            h = hs[k]
+            dot(w_z, xz[k], out=h)
+            psi = float(xs[k][3])
             if not -_PI <= psi < _PI:
-                z += w_psi * (((psi + _PI) % _TWO_PI - _PI) - psi)
-            tanh(z, out=hs[k])
+                h += w_psi * (((psi + _PI) % _TWO_PI - _PI) - psi)
+            tanh(h, out=h)
             dot(w_out, vs[k], out=xs[k + 1])
         return self.X
 

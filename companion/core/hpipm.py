@@ -114,8 +114,11 @@ def _prototypes(lib: ctypes.CDLL) -> None:
         getattr(lib, f"d_ocp_qp_ipm_arg_set_{name}").argtypes = [p, p]
     for name in ("A", "B", "b", "Q", "S", "R", "q", "r", "lbu", "ubu", "lbx", "ubx", "idxb"):
         getattr(lib, f"d_ocp_qp_set_{name}").argtypes = [i, p, p]
+    for name in ("A", "B", "Q", "R", "q", "r", "lbu", "ubu", "lbx", "ubx"):
+        getattr(lib, f"d_ocp_qp_get_{name}").argtypes = [i, p, p]
     for name in ("u", "x"):
         getattr(lib, f"d_ocp_qp_sol_get_{name}").argtypes = [i, p, p]
+        getattr(lib, f"d_ocp_qp_sol_set_{name}").argtypes = [i, p, p]
     lib.d_ocp_qp_ipm_solve.argtypes = [p] * 4
     lib.d_ocp_qp_ipm_get_status.argtypes = [p, p]
     lib.d_ocp_qp_ipm_get_iter.argtypes = [p, p]
@@ -155,7 +158,7 @@ class StageQP:
     changed), :meth:`load_bounds` (the input bounds, per QP) and :meth:`solve`.
     """
 
-    def __init__(self, N: int, m: int, nx: int, idxbx, settings: dict | None = None) -> None:
+    def __init__(self, N: int, m: int, nx: int, idxbx, settings: dict | None = None, direct: bool = True) -> None:
         lib = library()
         self.lib, self.N, self.m, self.nx = lib, N, m, nx
         idxbx = np.asarray(idxbx, dtype=np.int32)
@@ -228,6 +231,15 @@ class StageQP:
         self._status = ctypes.c_int(0)
         self._iter = ctypes.c_int(0)
         self.status, self.iterations = "unsolved", 0
+        self._qmem = np.frombuffer(self.qp.mem, dtype=np.float64, count=len(self.qp.mem) // 8)
+        self._smem = np.frombuffer(self.sol.mem, dtype=np.float64, count=len(self.sol.mem) // 8)
+        self._wmap = self._map_writes() if direct else None
+        self._smap = self._map_solution() if direct else None
+
+    @property
+    def direct(self) -> bool:
+        """Whether data moves by numpy into HPIPM's memory (the map was found and checked)."""
+        return self._wmap is not None and self._smap is not None
 
     def _set_int(self, name: str, value: int) -> None:
         v = ctypes.c_int(int(value))
@@ -237,8 +249,123 @@ class StageQP:
         v = ctypes.c_double(float(value))
         getattr(self.lib, f"d_ocp_qp_ipm_arg_set_{name}")(ctypes.addressof(v), self.arg.p)
 
+    # ----- moving data: per-stage calls, or the same writes found once and done by numpy ------------
+    def _fields(self) -> dict[str, tuple]:
+        """Per field: (setter, its per-stage calls, the source array, getter, its calls)."""
+        lib = self.lib
+        return {
+            "B": (lib.d_ocp_qp_set_B, self._calls_B, self.Bt, lib.d_ocp_qp_get_B),
+            "A": (lib.d_ocp_qp_set_A, self._calls_A, self.At, lib.d_ocp_qp_get_A),
+            "q": (lib.d_ocp_qp_set_q, self._calls_q, self.q, lib.d_ocp_qp_get_q),
+            "r": (lib.d_ocp_qp_set_r, self._calls_r, self.r, lib.d_ocp_qp_get_r),
+            "lbx": (lib.d_ocp_qp_set_lbx, self._calls_lbx, self.lbx, lib.d_ocp_qp_get_lbx),
+            "ubx": (lib.d_ocp_qp_set_ubx, self._calls_ubx, self.ubx, lib.d_ocp_qp_get_ubx),
+            "Q": (lib.d_ocp_qp_set_Q, self._calls_Q, self._Q, lib.d_ocp_qp_get_Q),
+            "R": (lib.d_ocp_qp_set_R, self._calls_R, self._R, lib.d_ocp_qp_get_R),
+            "lbu": (lib.d_ocp_qp_set_lbu, self._calls_lbu, self.lbu, lib.d_ocp_qp_get_lbu),
+            "ubu": (lib.d_ocp_qp_set_ubu, self._calls_ubu, self.ubu, lib.d_ocp_qp_get_ubu),
+        }
+
+    def _map_writes(self) -> dict[str, tuple] | None:
+        """Where each setter puts each entry in the QP's memory, or None if that cannot be established.
+
+        Every setter only copies (and for upper bounds negates) the values it is given into HPIPM's
+        memory, which this object owns. Each field is set once from distinct values; the memory that
+        changed says where each entry went and with which sign. Writing the same places from numpy is
+        then one indexed assignment per field instead of a call per stage (which cost 0.4 us each: 2 ms
+        a tick at N = 160). The map is checked against the library's own getters before use; anything
+        unexpected (a value that is not a copy, an entry never found, a getter that disagrees) keeps the
+        per-stage calls.
+        """
+        mem = np.frombuffer(self.qp.mem, dtype=np.float64, count=len(self.qp.mem) // 8)
+        maps = {}
+        for name, (setter, calls, src, _get) in self._fields().items():
+            flat = src.reshape(-1)
+            pattern = 1000.125 + np.arange(flat.size, dtype=float)  # exact, distinct, far from 0
+            flat[:] = pattern
+            before = mem.copy()
+            for k, a in calls:
+                setter(k, a, self.qp.p)
+            changed = np.flatnonzero(mem.view(np.uint64) != before.view(np.uint64))  # NaN-safe
+            vals = mem[changed]
+            idx = np.rint(np.abs(vals) - 1000.125).astype(np.int64)
+            valid = (idx >= 0) & (idx < flat.size)
+            if not valid.all() or not np.array_equal(np.abs(vals), pattern[idx]):
+                return None
+            maps[name] = (changed, idx, np.sign(vals))
+            flat[:] = 0.0
+            mem[changed] = 0.0
+        return maps if self._check_writes(maps, mem) else None
+
+    def _check_writes(self, maps: dict[str, tuple], mem: np.ndarray) -> bool:
+        rng = np.random.default_rng(0)
+        getter_calls = {"B": self._calls_B, "A": self._calls_A, "q": self._calls_q, "r": self._calls_r,
+                        "lbx": self._calls_lbx, "ubx": self._calls_ubx, "Q": self._calls_Q, "R": self._calls_R,
+                        "lbu": self._calls_lbu, "ubu": self._calls_ubu}
+        for name, (_set, calls, src, getter) in self._fields().items():
+            dst, idx, sign = maps[name]
+            want = rng.uniform(-1.0, 1.0, src.shape)
+            if name in ("Q", "R"):  # symmetric, as the Hessian blocks are
+                want = want + np.swapaxes(want, 1, 2)
+            mem[dst] = sign * want.reshape(-1)[idx]
+            got = np.zeros_like(src)
+            gbase, stride = _addr(got), got.strides[0]
+            sbase = _addr(src)
+            for k, a in getter_calls[name]:
+                getter(k, self.qp.p, gbase + (a - sbase))
+            rows = sorted({(a - sbase) // stride for _k, a in calls})
+            if not np.array_equal(got[rows], want[rows]):
+                return False
+            mem[dst] = 0.0
+        return True
+
+    def _map_solution(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Where the solution's u_i and x_{i+1} live in the solution's memory (found and checked likewise)."""
+        lib = self.lib
+        mem = np.frombuffer(self.sol.mem, dtype=np.float64, count=len(self.sol.mem) // 8)
+        out = []
+        for setter, getter, calls, dest in ((lib.d_ocp_qp_sol_set_u, lib.d_ocp_qp_sol_get_u, self._calls_u, self._u),
+                                            (lib.d_ocp_qp_sol_set_x, lib.d_ocp_qp_sol_get_x, self._calls_x, self._x)):
+            flat = dest.reshape(-1)
+            pattern = 1000.125 + np.arange(flat.size, dtype=float)
+            flat[:] = pattern
+            before = mem.copy()
+            for k, a in calls:
+                setter(k, a, self.sol.p)
+            changed = np.flatnonzero(mem.view(np.uint64) != before.view(np.uint64))  # NaN-safe
+            vals = mem[changed]
+            if vals.size != flat.size or not np.array_equal(np.sort(vals), pattern):
+                return None
+            where = np.empty(flat.size, dtype=np.int64)
+            where[np.rint(vals - 1000.125).astype(np.int64)] = changed
+            mem[where] = -pattern  # read back through the getters: the same places
+            flat[:] = 0.0
+            for k, a in calls:
+                getter(k, self.sol.p, a)
+            if not np.array_equal(flat, -pattern):
+                return None
+            mem[where] = 0.0
+            flat[:] = 0.0
+            out.append(where)
+        return out[0], out[1]
+
+    def _write(self, name: str, src: np.ndarray) -> None:
+        dst, idx, sign = self._wmap[name]
+        self._qmem[dst] = sign * src.reshape(-1)[idx]
+
     def load(self, hessian: bool = True) -> None:
         """Copy the dynamics, gradients and state bounds (with ``hessian``, the diagonals) into HPIPM."""
+        if hessian:
+            self._diag_Q[:] = self.Qd
+            self._diag_R[:] = self.Rd
+        if self._wmap is not None:
+            for name, src in (("B", self.Bt), ("A", self.At), ("q", self.q), ("r", self.r), ("lbx", self.lbx),
+                              ("ubx", self.ubx)):
+                self._write(name, src)
+            if hessian:
+                self._write("Q", self._Q)
+                self._write("R", self._R)
+            return
         lib, qp = self.lib, self.qp.p
         for fn, calls in ((lib.d_ocp_qp_set_B, self._calls_B), (lib.d_ocp_qp_set_A, self._calls_A),
                           (lib.d_ocp_qp_set_q, self._calls_q), (lib.d_ocp_qp_set_r, self._calls_r),
@@ -246,14 +373,16 @@ class StageQP:
             for k, a in calls:
                 fn(k, a, qp)
         if hessian:
-            self._diag_Q[:] = self.Qd
-            self._diag_R[:] = self.Rd
             for fn, calls in ((lib.d_ocp_qp_set_Q, self._calls_Q), (lib.d_ocp_qp_set_R, self._calls_R)):
                 for k, a in calls:
                     fn(k, a, qp)
 
     def load_bounds(self) -> None:
         """Copy the input bounds into HPIPM."""
+        if self._wmap is not None:
+            self._write("lbu", self.lbu)
+            self._write("ubu", self.ubu)
+            return
         lib, qp = self.lib, self.qp.p
         for fn, calls in ((lib.d_ocp_qp_set_lbu, self._calls_lbu), (lib.d_ocp_qp_set_ubu, self._calls_ubu)):
             for k, a in calls:
@@ -271,6 +400,10 @@ class StageQP:
         lib.d_ocp_qp_ipm_get_iter(self.ws.p, ctypes.addressof(self._iter))
         self.status = STATUS.get(self._status.value, f"status {self._status.value}")
         self.iterations = self._iter.value
+        if self._smap is not None:
+            np.take(self._smem, self._smap[0], out=self._u.reshape(-1))
+            np.take(self._smem, self._smap[1], out=self._x.reshape(-1))
+            return self._u, self._x
         sol = self.sol.p
         for fn, calls in ((lib.d_ocp_qp_sol_get_u, self._calls_u), (lib.d_ocp_qp_sol_get_x, self._calls_x)):
             for k, a in calls:
