@@ -57,6 +57,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         import os
 
+        if args.repeat < 1:
+            print(f"error: --repeat must be >= 1, got {args.repeat}", file=sys.stderr)
+            return 2
         horizons = tuple(int(n) for n in args.horizons.split(",")) if args.horizons else (
             (10, 40) if args.quick else bench_mpc.HORIZONS)
         # Some solvers' C code prints banners on stdout; keep stdout for the JSON alone.
@@ -69,7 +72,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                                 phase3_s=args.phase3_s if args.phase3_s else (30.0 if args.quick else 120.0),
                                 formulations=tuple(args.formulations.split(",")),
                                 peers=tuple(p for p in args.peers.split(",") if p),
-                                progress=progress)
+                                progress=progress, repeat=args.repeat)
         finally:
             sys.stdout.flush()
             os.dup2(saved, 1)
@@ -285,6 +288,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--formulations", default="condensed,sparse", help="mpc: condensed, sparse")
     p.add_argument("--peers", default="rk4-sqp,casadi-ipopt", help="mpc: peers to run beside ours ('' for none)")
     p.add_argument("--plot", help="mpc: write the tick-time-against-N figure (PNG) here")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="mpc: fly each run this many times and keep the fastest (best of K, as timeit)")
     p.add_argument("--models-dir", help="folder with the model files (default config/models)")
     p.set_defaults(func=_cmd_bench)
 

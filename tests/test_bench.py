@@ -16,10 +16,17 @@ def test_bench_mpc_shape_and_figures(tmp_path):
         peers += ("casadi-ipopt",)
     except ImportError:
         pass
-    res = bench_mpc.run(models=("nn1",), horizons=(10, 20), backends=("daqp", "piqp"), phase3_s=22.0,
+    from companion.core import hpipm
+
+    backends = ("daqp", "piqp") + (("hpipm",) if hpipm.available() else ())
+    res = bench_mpc.run(models=("nn1",), horizons=(10, 20), backends=backends, phase3_s=22.0,
                         phase1_s=30.0, peers=peers)
     forms = {(r["formulation"], r["backend"]) for r in res["runs"]}
-    assert forms == {("condensed", "daqp"), ("condensed", "piqp"), ("sparse", "piqp")}  # daqp is dense only
+    expected = {("condensed", "daqp"), ("condensed", "piqp"), ("sparse", "piqp")}  # daqp is dense only
+    if hpipm.available():
+        expected.add(("sparse", "hpipm"))  # and HPIPM sparse only
+        assert res["hpipm"]["available"] and isinstance(res["hpipm"]["direct_memory"], bool)
+    assert forms == expected
     for r in res["runs"] + res["peers"]:
         assert r["completed"] and r["ticks"] > 50
         assert set(r["tick_ms"]) == {"median", "p95", "p99", "max"}
@@ -34,6 +41,20 @@ def test_bench_mpc_shape_and_figures(tmp_path):
     # Condensed and sparse are the same QP: the same tracking.
     e = {(r["formulation"], r["backend"], r["N"]): r["max_abs_err_m"]["phase1"] for r in res["runs"]}
     assert np.allclose(e[("condensed", "piqp", 20)], e[("sparse", "piqp", 20)], atol=2e-3)
+    if hpipm.available():
+        assert np.allclose(e[("condensed", "daqp", 20)], e[("sparse", "hpipm", 20)], atol=2e-3)
+
+
+def test_repeats_keep_the_fastest_flight():
+    medians = iter([3.0, 1.0, 2.0])
+
+    def fly():
+        m = next(medians)
+        return {"tick_ms": {"median": m}}, {"qp_ms": [m]}, 10.0 * m
+
+    summary, split, wall, each = bench_mpc._best_of(3, fly)  # noqa: SLF001
+    assert each == [3.0, 1.0, 2.0]
+    assert summary["tick_ms"]["median"] == 1.0 and split == {"qp_ms": [1.0]} and wall == 10.0
 
 
 def test_unknown_peer_is_an_error():

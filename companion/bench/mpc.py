@@ -95,28 +95,50 @@ def _fly(model_name, horizon, backend, formulation, mission, scenario, solver=No
     return summary, split, time.perf_counter() - wall0
 
 
+def _best_of(repeat: int, fly) -> tuple[dict, dict, float, list[float]]:
+    """Fly ``repeat`` times; the flight with the lowest median tick, and every flight's median.
+
+    Best of K, as timeit does: the runs are the same closed loop (the same ticks, bit for bit, unless a
+    deadline cut differs), so the spread between them is the machine's, not the controller's.
+    """
+    best, medians = None, []
+    for _ in range(max(1, repeat)):
+        out = fly()
+        medians.append(out[0]["tick_ms"]["median"])
+        if best is None or medians[-1] < best[0]["tick_ms"]["median"]:
+            best = out
+    return (*best, medians)
+
+
 def run_one(model: str, horizon: int, backend: str, mission: Mission, scenario: str = "disturbed",
-            formulation: str = "condensed") -> dict[str, Any]:
-    summary, split, wall = _fly(model, horizon, backend, formulation, mission, scenario)
-    return _entry(model, horizon, backend, formulation, summary, split, wall)
+            formulation: str = "condensed", repeat: int = 1) -> dict[str, Any]:
+    summary, split, wall, medians = _best_of(repeat, lambda: _fly(model, horizon, backend, formulation, mission,
+                                                                  scenario))
+    entry = _entry(model, horizon, backend, formulation, summary, split, wall)
+    entry["tick_ms_median_of_each_repeat"] = medians
+    return entry
 
 
-def run_peer(name: str, model: str, horizon: int, mission: Mission, scenario: str, backend: str) -> dict[str, Any]:
+def run_peer(name: str, model: str, horizon: int, mission: Mission, scenario: str, backend: str,
+             repeat: int = 1) -> dict[str, Any]:
     """``rk4-sqp``: the same SQP on the RK4 model; ``casadi-ipopt``: CasADi multiple shooting on eq. (3)."""
     rk4 = RK4_MODEL[model]
     if name == "rk4-sqp":
-        summary, split, wall = _fly(rk4, horizon, backend, "condensed", mission, scenario)
+        summary, split, wall, medians = _best_of(repeat, lambda: _fly(rk4, horizon, backend, "condensed", mission,
+                                                                      scenario))
     elif name == "casadi-ipopt":
         from companion.bench.casadi_peer import CasadiNMPC
 
         def make(dt_model, params, settings):
             return CasadiNMPC(params, settings, dt_model.T, max(1, round(dt_model.T / 0.25)))
 
-        summary, split, wall = _fly(rk4, horizon, None, "condensed", mission, scenario, solver=make)
+        summary, split, wall, medians = _best_of(repeat, lambda: _fly(rk4, horizon, None, "condensed", mission,
+                                                                      scenario, solver=make))
     else:
         raise ValueError(f"unknown peer {name!r}")
     entry = _entry(model, horizon, backend if name == "rk4-sqp" else "ipopt", "condensed" if name == "rk4-sqp"
                    else "multiple-shooting", summary, split, wall)
+    entry["tick_ms_median_of_each_repeat"] = medians
     entry["name"] = name
     entry["prediction_model"] = rk4 if name == "rk4-sqp" else "eq. (3), RK4 in CasADi"
     return entry
@@ -124,7 +146,7 @@ def run_peer(name: str, model: str, horizon: int, mission: Mission, scenario: st
 
 def run(models=("nn1", "nn2"), horizons=HORIZONS, backends=None, phase3_s: float = 120.0,
         scenario: str = "disturbed", formulations=("condensed", "sparse"), peers=("rk4-sqp", "casadi-ipopt"),
-        peer_horizons=(10,), progress=None, phase1_s: float | None = None) -> dict[str, Any]:
+        peer_horizons=(10,), progress=None, phase1_s: float | None = None, repeat: int = 1) -> dict[str, Any]:
     backends = tuple(backends or controller_backends())
     mission = bench_mission(phase3_s, phase1_s)
     runs: list[dict[str, Any]] = []
@@ -151,7 +173,7 @@ def run(models=("nn1", "nn2"), horizons=HORIZONS, backends=None, phase3_s: float
                         continue
                     if progress:
                         progress(f"{model} N={N} {formulation} {backend}")
-                    runs.append(run_one(model, N, backend, mission, scenario, formulation))
+                    runs.append(run_one(model, N, backend, mission, scenario, formulation, repeat))
                     note(runs[-1])
     best: dict[str, Any] = {}
     for r in runs:
@@ -173,7 +195,7 @@ def run(models=("nn1", "nn2"), horizons=HORIZONS, backends=None, phase3_s: float
                 backend = ours["backend"] if ours else "daqp"
                 if progress:
                     progress(f"peer {name} {model} N={N}")
-                peer_runs.append(run_peer(name, model, N, mission, scenario, backend))
+                peer_runs.append(run_peer(name, model, N, mission, scenario, backend, repeat))
                 note(peer_runs[-1])
     # Growth with the horizon: each N's fastest median tick over N = 10's fastest (linear growth: N / 10).
     growth = {}
@@ -190,6 +212,8 @@ def run(models=("nn1", "nn2"), horizons=HORIZONS, backends=None, phase3_s: float
     return {
         "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine(),
                     "cpus": os.cpu_count()},
+        "repeat": repeat,
+        "hpipm": _hpipm_info(),
         "scenario": scenario,
         "mission": {"phases": ["descent", "transit", f"inspection (first {phase3_s:g} s)"]},
         "runs": runs,
@@ -200,6 +224,16 @@ def run(models=("nn1", "nn2"), horizons=HORIZONS, backends=None, phase3_s: float
         "fastest": {k: {"backend": v["backend"], "formulation": v["formulation"],
                         "tick_ms_median": v["tick_ms"]["median"]} for k, v in best.items()},
     }
+
+
+def _hpipm_info() -> dict[str, Any]:
+    from companion.core import hpipm
+
+    if not hpipm.available():
+        return {"available": False}
+    probe = hpipm.StageQP(10, 4, 8, [4, 5, 6, 7])
+    return {"available": True, "library": hpipm.library()._name, "settings": dict(hpipm.SETTINGS),  # noqa: SLF001
+            "direct_memory": probe.direct}
 
 
 def plot_horizons(res: dict[str, Any], path) -> None:
