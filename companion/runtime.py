@@ -1133,8 +1133,12 @@ class Companion:
         self.counters.solver_failures += 1
         if self._bad_ticks == SOLVER_SWAP_AFTER and not self._backend_swapped:
             current = self.ap.settings.qp_backend
-            others = [b for b in available_backends() if b != current and b in ("daqp", "quadprog", "proxqp",
-                                                                                "clarabel", "piqp")]
+            # The formulation stays: a sparse QP goes to a sparse solver (a dense one on the banded QP
+            # of a long horizon would be the slowest choice), a condensed one to the dense solvers first.
+            order = (("piqp", "clarabel", "osqp") if self.ap.settings.formulation == "sparse"
+                     else ("daqp", "quadprog", "proxqp", "clarabel", "piqp"))
+            installed = available_backends()
+            others = [b for b in order if b != current and b in installed]
             if others:
                 self._backend_swapped = True
                 self.ap.reconfigure(replace(self.ap.settings, qp_backend=others[0]))

@@ -171,3 +171,51 @@ def test_direct_memory_writes_match_the_per_stage_calls(nn2, params):
         answers.append(qp.solve(lb, ub))
     for a, b in zip(answers[:3], answers[3:]):
         assert np.array_equal(a, b)
+
+
+def test_a_failing_hpipm_is_swapped_for_a_sparse_solver(tmp_path, monkeypatch):
+    """HPIPM raising in flight: the ticks fall back to the shifted plan and after SOLVER_SWAP_AFTER bad
+    ticks the companion switches to PIQP (a sparse solver: the formulation stays); the mission completes."""
+    from companion.config import load_vehicle
+    from companion.core.autopilot import Autopilot
+    from companion.ground import GcsConfig
+    from companion.runtime import SOLVER_SWAP_AFTER, Companion, CompanionConfig
+    from companion.sim import load_dt_model
+    from tests.sitl_helpers import sitl_thread
+    from tests.test_companion_sitl import mission_file
+
+    params = load_vehicle()
+    mission = load_mission(mission_file(tmp_path, hold=2.0, duration=25.0))
+    ctrl = load_controller("nn1")
+    settings = replace(ctrl.nmpc, formulation="sparse", qp_backend="hpipm", horizon=20)
+    ap = Autopilot(load_dt_model("nn1", params), params, settings, mission, ctrl.observer_gain, ctrl.observer_bound)
+    broken = {"on": False}
+    real_solve = hpipm.StageQP.solve
+
+    def solve(self):
+        if broken["on"]:
+            raise RuntimeError("hpipm exploded")
+        return real_solve(self)
+
+    monkeypatch.setattr(hpipm.StageQP, "solve", solve)
+    with sitl_thread("nominal", lockstep=True, initial=np.r_[mission.start_position, 0, 0, 0, 0, 0]) as v:
+        comp = Companion(CompanionConfig(vehicle_address=v.ep.address, lockstep=True, gcs=GcsConfig(enabled=False)),
+                         ap, params.full_scale_array)
+        sent = []
+        real_send = comp.output.send
+        comp.output.send = lambda tau: (sent.append(np.array(tau)), real_send(tau))
+        real_tick = comp._tick
+
+        def tick(sample):
+            broken["on"] = comp.counters.ticks >= 5  # from the 6th tick on, for as long as HPIPM is used
+            return real_tick(sample)
+
+        comp._tick = tick
+        done = comp.run(start=True, max_wall_s=120)
+    texts = [e["text"] for e in comp.events]
+    assert done, texts
+    assert any("QP backend hpipm failing: switched to piqp" in t for t in texts), texts
+    assert comp.ap.settings.qp_backend == "piqp" and comp.ap.settings.formulation == "sparse"
+    assert SOLVER_SWAP_AFTER <= comp.counters.solver_failures < 2 * SOLVER_SWAP_AFTER
+    lim = params.thrust_limit_array
+    assert all(np.all(np.isfinite(t)) and np.all(np.abs(t) <= lim + 1e-9) for t in sent)
