@@ -122,12 +122,12 @@ def controller_backends() -> tuple[str, ...]:
 def check_backend(name: str) -> str:
     """The name of an installed backend (qpsolvers or structured), or a ValueError listing them."""
     name = ALIASES.get(name, name)
-    if name not in controller_backends():
-        hint = ("" if name not in STRUCTURED else
-                f" ({name} needs its library: install the 'fast' extra, or set COMPANION_HPIPM_LIB)")
-        raise ValueError(f"unknown or uninstalled QP backend {name!r}{hint}; installed: "
-                         f"{', '.join(controller_backends())}")
-    return name
+    if name in available_backends() or (name in STRUCTURED and name in structured_backends()):
+        return name
+    hint = ("" if name not in STRUCTURED else
+            f" ({name} needs its library: install the 'fast' extra, or set COMPANION_HPIPM_LIB)")
+    raise ValueError(f"unknown or uninstalled QP backend {name!r}{hint}; installed: "
+                     f"{', '.join(controller_backends())}")
 
 
 #: Backends that take only sparse matrices, and those that take only dense ones; the others (proxqp,
