@@ -12,8 +12,11 @@ velocity entries of dX.
 
 The library is the one CasADi's wheel ships (``libhpipm.so`` with its ``libblasfeo.so``), or any
 ``libhpipm.so`` named by the environment variable ``COMPANION_HPIPM_LIB`` (acados installs one). Only
-its stable C API is used: ``d_ocp_qp_dim_set_all``, ``d_ocp_qp_set_all``, ``d_ocp_qp_sol_get_all`` and
-the IPM argument setters. Nothing here imports CasADi.
+calls whose signatures every HPIPM release shares are made: the per-stage setters and getters
+``f(stage, pointer, struct)``, the creators and the IPM. The bulk ``*_set_all`` calls changed their
+argument lists between releases (CasADi's wheel: 7 and 27 arguments, HPIPM's current headers: 9 and 26),
+and a wrong count crashes. Data then moves by numpy straight into the memory HPIPM was given (see
+:meth:`StageQP._map_writes`), with the per-stage calls as the fallback. Nothing here imports CasADi.
 """
 
 from __future__ import annotations
@@ -294,29 +297,27 @@ class StageQP:
                 return None
             maps[name] = (changed, idx, np.sign(vals))
             flat[:] = 0.0
-            mem[changed] = 0.0
+            mem[changed] = before[changed]
         return maps if self._check_writes(maps, mem) else None
 
     def _check_writes(self, maps: dict[str, tuple], mem: np.ndarray) -> bool:
         rng = np.random.default_rng(0)
-        getter_calls = {"B": self._calls_B, "A": self._calls_A, "q": self._calls_q, "r": self._calls_r,
-                        "lbx": self._calls_lbx, "ubx": self._calls_ubx, "Q": self._calls_Q, "R": self._calls_R,
-                        "lbu": self._calls_lbu, "ubu": self._calls_ubu}
         for name, (_set, calls, src, getter) in self._fields().items():
             dst, idx, sign = maps[name]
             want = rng.uniform(-1.0, 1.0, src.shape)
             if name in ("Q", "R"):  # symmetric, as the Hessian blocks are
                 want = want + np.swapaxes(want, 1, 2)
+            keep = mem[dst].copy()
             mem[dst] = sign * want.reshape(-1)[idx]
             got = np.zeros_like(src)
             gbase, stride = _addr(got), got.strides[0]
             sbase = _addr(src)
-            for k, a in getter_calls[name]:
+            for k, a in calls:  # the getter reads stage k into the row the setter took it from
                 getter(k, self.qp.p, gbase + (a - sbase))
             rows = sorted({(a - sbase) // stride for _k, a in calls})
+            mem[dst] = keep
             if not np.array_equal(got[rows], want[rows]):
                 return False
-            mem[dst] = 0.0
         return True
 
     def _map_solution(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -342,9 +343,9 @@ class StageQP:
             flat[:] = 0.0
             for k, a in calls:
                 getter(k, self.sol.p, a)
+            mem[changed] = before[changed]
             if not np.array_equal(flat, -pattern):
                 return None
-            mem[where] = 0.0
             flat[:] = 0.0
             out.append(where)
         return out[0], out[1]

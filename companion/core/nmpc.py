@@ -16,8 +16,9 @@ the controller never locks up on a stale input.
 The tick's hot path keeps what it can per horizon and set of thrusters (:class:`_Workspace`): two
 rollout buffers that keep the network's activations, so each linearisation is one product on them
 (:meth:`NeuralDTModel.jacobians`); the QP built directly in units of tau_max into kept arrays, DAQP
-called on them, or (sparse) a CSC pattern built once and a PIQP solver kept between QPs. The pure
-builders below (:func:`build_condensed_qp`, :func:`build_sparse_qp`) state the same QPs plainly.
+called on them, or (sparse) a CSC pattern built once and a PIQP solver kept between QPs, or (sparse,
+``hpipm``) the stages handed to HPIPM's Riccati interior point. The pure builders below
+(:func:`build_condensed_qp`, :func:`build_sparse_qp`) state the same QPs plainly.
 """
 
 from __future__ import annotations
