@@ -1136,7 +1136,7 @@ class Companion:
             # The formulation stays: a sparse QP goes to a sparse solver (a dense one on the banded QP
             # of a long horizon would be the slowest choice), a condensed one to the dense solvers first.
             order = (("piqp", "clarabel", "osqp") if self.ap.settings.formulation == "sparse"
-                     else ("daqp", "quadprog", "proxqp", "clarabel", "piqp"))
+                     else ("daqp", "quadprog", "proxqp", "piqp", "clarabel"))
             installed = available_backends()
             others = [b for b in order if b != current and b in installed]
             if others:
