@@ -30,6 +30,33 @@ def sitl_thread(scenario: str = "nominal", can=None, **options):
         assert not th.is_alive(), "the SITL did not stop"
 
 
+def fly_lockstep(ap, params, before_tick, max_wall_s: float = 120.0):
+    """The companion flying ``ap``'s mission against a lockstep SITL thread (no ground-station link).
+
+    ``before_tick(comp)`` runs before each tick (to inject faults by tick count). Returns the companion,
+    whether the mission completed, and every thrust command it sent.
+    """
+    from companion.ground import GcsConfig
+    from companion.runtime import Companion, CompanionConfig
+
+    start = np.r_[ap.runner.mission.start_position, 0, 0, 0, 0, 0]
+    with sitl_thread("nominal", lockstep=True, initial=start) as v:
+        comp = Companion(CompanionConfig(vehicle_address=v.ep.address, lockstep=True, gcs=GcsConfig(enabled=False)),
+                         ap, params.full_scale_array)
+        sent = []
+        real_send = comp.output.send
+        comp.output.send = lambda tau: (sent.append(np.array(tau)), real_send(tau))
+        real_tick = comp._tick
+
+        def tick(sample):
+            before_tick(comp)
+            return real_tick(sample)
+
+        comp._tick = tick
+        done = comp.run(start=True, max_wall_s=max_wall_s)
+    return comp, done, sent
+
+
 class Client:
     """A ground-station-like MAVLink client (sysid 255 by default) talking to the vehicle."""
 

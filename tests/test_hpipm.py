@@ -178,10 +178,9 @@ def test_a_failing_hpipm_is_swapped_for_a_sparse_solver(tmp_path, monkeypatch):
     ticks the companion switches to PIQP (a sparse solver: the formulation stays); the mission completes."""
     from companion.config import load_vehicle
     from companion.core.autopilot import Autopilot
-    from companion.ground import GcsConfig
-    from companion.runtime import SOLVER_SWAP_AFTER, Companion, CompanionConfig
+    from companion.runtime import SOLVER_SWAP_AFTER
     from companion.sim import load_dt_model
-    from tests.sitl_helpers import sitl_thread
+    from tests.sitl_helpers import fly_lockstep
     from tests.test_companion_sitl import mission_file
 
     params = load_vehicle()
@@ -198,20 +197,11 @@ def test_a_failing_hpipm_is_swapped_for_a_sparse_solver(tmp_path, monkeypatch):
         return real_solve(self)
 
     monkeypatch.setattr(hpipm.StageQP, "solve", solve)
-    with sitl_thread("nominal", lockstep=True, initial=np.r_[mission.start_position, 0, 0, 0, 0, 0]) as v:
-        comp = Companion(CompanionConfig(vehicle_address=v.ep.address, lockstep=True, gcs=GcsConfig(enabled=False)),
-                         ap, params.full_scale_array)
-        sent = []
-        real_send = comp.output.send
-        comp.output.send = lambda tau: (sent.append(np.array(tau)), real_send(tau))
-        real_tick = comp._tick
 
-        def tick(sample):
-            broken["on"] = comp.counters.ticks >= 5  # from the 6th tick on, for as long as HPIPM is used
-            return real_tick(sample)
+    def before_tick(comp):
+        broken["on"] = comp.counters.ticks >= 5  # from the 6th tick on, for as long as HPIPM is used
 
-        comp._tick = tick
-        done = comp.run(start=True, max_wall_s=120)
+    comp, done, sent = fly_lockstep(ap, params, before_tick)
     texts = [e["text"] for e in comp.events]
     assert done, texts
     assert any("QP backend hpipm failing: switched to piqp" in t for t in texts), texts

@@ -15,7 +15,7 @@ from companion.link.gcs_client import GcsClient
 from companion.link.mavlink import mav
 from companion.runtime import SOLVER_SAFE_AFTER, Companion, CompanionConfig
 from companion.sim import load_dt_model
-from tests.sitl_helpers import sitl_thread
+from tests.sitl_helpers import fly_lockstep, sitl_thread
 from tests.test_companion_sitl import mission_file
 
 WAYPOINTS = CONFIG_DIR / "missions" / "harbour.waypoints"
@@ -50,21 +50,12 @@ def test_qp_backend_that_raises_or_answers_garbage(tmp_path, monkeypatch):
 
     monkeypatch.setattr(daqp, "solve", faulty_daqp)
     monkeypatch.setattr(qpsolvers, "solve_qp", faulty_qpsolvers)
-    with sitl_thread("nominal", lockstep=True, initial=np.r_[mission.start_position, 0, 0, 0, 0, 0]) as v:
-        comp = Companion(CompanionConfig(vehicle_address=v.ep.address, lockstep=True, gcs=GcsConfig(enabled=False)),
-                         ap, params.full_scale_array)
-        sent = []
-        real_send = comp.output.send
-        comp.output.send = lambda tau: (sent.append(np.array(tau)), real_send(tau))
-        real_tick = comp._tick
 
-        def tick(sample):
-            k = comp.counters.ticks
-            fault["kind"] = "raise" if 5 <= k < 7 else "garbage" if 12 <= k < 12 + 3 * SOLVER_SAFE_AFTER else None
-            return real_tick(sample)
+    def before_tick(comp):
+        k = comp.counters.ticks
+        fault["kind"] = "raise" if 5 <= k < 7 else "garbage" if 12 <= k < 12 + 3 * SOLVER_SAFE_AFTER else None
 
-        comp._tick = tick
-        done = comp.run(start=True, max_wall_s=120)
+    comp, done, sent = fly_lockstep(ap, params, before_tick)
     texts = [e["text"] for e in comp.events]
     assert done, texts  # the mission still completes
     assert any("switched to" in t for t in texts)

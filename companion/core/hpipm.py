@@ -40,6 +40,8 @@ STATUS = {0: "success", 1: "max_iter", 2: "min_step", 3: "nan_sol", 4: "incons_e
 SETTINGS = {"mode": "speed", "iter_max": 50, "tol_stat": 1e-6, "tol_eq": 1e-8, "tol_ineq": 1e-8, "tol_comp": 1e-8}
 
 _P = ctypes.c_void_p
+#: The first of the distinct values the memory probes write (exact in binary, far from 0 and 1).
+_PATTERN0 = 1000.125
 
 
 class HPIPMUnavailable(ImportError):
@@ -254,7 +256,7 @@ class StageQP:
 
     # ----- moving data: per-stage calls, or the same writes found once and done by numpy ------------
     def _fields(self) -> dict[str, tuple]:
-        """Per field: (setter, its per-stage calls, the source array, getter, its calls)."""
+        """Per field: (setter, its per-stage calls, the source array, getter)."""
         lib = self.lib
         return {
             "B": (lib.d_ocp_qp_set_B, self._calls_B, self.Bt, lib.d_ocp_qp_get_B),
@@ -269,6 +271,21 @@ class StageQP:
             "ubu": (lib.d_ocp_qp_set_ubu, self._calls_ubu, self.ubu, lib.d_ocp_qp_get_ubu),
         }
 
+    @staticmethod
+    def _probe(mem: np.ndarray, flat: np.ndarray, setter, calls, struct: int):
+        """Fill ``flat`` with distinct values and pass it through the per-stage ``setter``.
+
+        Returns (the values, the positions of ``mem`` that changed, their new values, ``mem`` before).
+        The comparison is on the bits, so NaN in the memory is not a change.
+        """
+        pattern = _PATTERN0 + np.arange(flat.size, dtype=float)  # exact, distinct, far from 0
+        flat[:] = pattern
+        before = mem.copy()
+        for k, a in calls:
+            setter(k, a, struct)
+        changed = np.flatnonzero(mem.view(np.uint64) != before.view(np.uint64))
+        return pattern, changed, mem[changed], before
+
     def _map_writes(self) -> dict[str, tuple] | None:
         """Where each setter puts each entry in the QP's memory, or None if that cannot be established.
 
@@ -280,35 +297,32 @@ class StageQP:
         unexpected (a value that is not a copy, an entry never found, a getter that disagrees) keeps the
         per-stage calls.
         """
-        mem = np.frombuffer(self.qp.mem, dtype=np.float64, count=len(self.qp.mem) // 8)
+        mem = self._qmem
         maps = {}
         for name, (setter, calls, src, _get) in self._fields().items():
             flat = src.reshape(-1)
-            pattern = 1000.125 + np.arange(flat.size, dtype=float)  # exact, distinct, far from 0
-            flat[:] = pattern
-            before = mem.copy()
-            for k, a in calls:
-                setter(k, a, self.qp.p)
-            changed = np.flatnonzero(mem.view(np.uint64) != before.view(np.uint64))  # NaN-safe
-            vals = mem[changed]
-            idx = np.rint(np.abs(vals) - 1000.125).astype(np.int64)
+            pattern, changed, vals, before = self._probe(mem, flat, setter, calls, self.qp.p)
+            idx = np.rint(np.abs(vals) - _PATTERN0).astype(np.int64)
             valid = (idx >= 0) & (idx < flat.size)
             if not valid.all() or not np.array_equal(np.abs(vals), pattern[idx]):
                 return None
-            maps[name] = (changed, idx, np.sign(vals))
+            sign = np.sign(vals)
+            negate = bool(sign[0] < 0) if sign.size and np.all(sign == sign[0]) else sign  # one sign per field
+            maps[name] = (changed, idx, negate)
             flat[:] = 0.0
             mem[changed] = before[changed]
-        return maps if self._check_writes(maps, mem) else None
+        return maps if self._check_writes(maps) else None
 
-    def _check_writes(self, maps: dict[str, tuple], mem: np.ndarray) -> bool:
+    def _check_writes(self, maps: dict[str, tuple]) -> bool:
         rng = np.random.default_rng(0)
+        mem = self._qmem
         for name, (_set, calls, src, getter) in self._fields().items():
-            dst, idx, sign = maps[name]
+            dst = maps[name][0]
             want = rng.uniform(-1.0, 1.0, src.shape)
             if name in ("Q", "R"):  # symmetric, as the Hessian blocks are
                 want = want + np.swapaxes(want, 1, 2)
             keep = mem[dst].copy()
-            mem[dst] = sign * want.reshape(-1)[idx]
+            self._write(name, want, maps)
             got = np.zeros_like(src)
             gbase, stride = _addr(got), got.strides[0]
             sbase = _addr(src)
@@ -323,22 +337,16 @@ class StageQP:
     def _map_solution(self) -> tuple[np.ndarray, np.ndarray] | None:
         """Where the solution's u_i and x_{i+1} live in the solution's memory (found and checked likewise)."""
         lib = self.lib
-        mem = np.frombuffer(self.sol.mem, dtype=np.float64, count=len(self.sol.mem) // 8)
+        mem = self._smem
         out = []
         for setter, getter, calls, dest in ((lib.d_ocp_qp_sol_set_u, lib.d_ocp_qp_sol_get_u, self._calls_u, self._u),
                                             (lib.d_ocp_qp_sol_set_x, lib.d_ocp_qp_sol_get_x, self._calls_x, self._x)):
             flat = dest.reshape(-1)
-            pattern = 1000.125 + np.arange(flat.size, dtype=float)
-            flat[:] = pattern
-            before = mem.copy()
-            for k, a in calls:
-                setter(k, a, self.sol.p)
-            changed = np.flatnonzero(mem.view(np.uint64) != before.view(np.uint64))  # NaN-safe
-            vals = mem[changed]
+            pattern, changed, vals, before = self._probe(mem, flat, setter, calls, self.sol.p)
             if vals.size != flat.size or not np.array_equal(np.sort(vals), pattern):
                 return None
             where = np.empty(flat.size, dtype=np.int64)
-            where[np.rint(vals - 1000.125).astype(np.int64)] = changed
+            where[np.rint(vals - _PATTERN0).astype(np.int64)] = changed
             mem[where] = -pattern  # read back through the getters: the same places
             flat[:] = 0.0
             for k, a in calls:
@@ -350,9 +358,14 @@ class StageQP:
             out.append(where)
         return out[0], out[1]
 
-    def _write(self, name: str, src: np.ndarray) -> None:
-        dst, idx, sign = self._wmap[name]
-        self._qmem[dst] = sign * src.reshape(-1)[idx]
+    def _write(self, name: str, src: np.ndarray, maps: dict[str, tuple] | None = None) -> None:
+        dst, idx, negate = (maps or self._wmap)[name]
+        vals = src.reshape(-1)[idx]
+        if negate is True:
+            np.negative(vals, out=vals)
+        elif negate is not False:  # mixed signs: the array of them
+            vals *= negate
+        self._qmem[dst] = vals
 
     def load(self, hessian: bool = True) -> None:
         """Copy the dynamics, gradients and state bounds (with ``hessian``, the diagonals) into HPIPM."""
