@@ -35,6 +35,10 @@ def test_bench_mpc_shape_and_figures(tmp_path):
     for r in res["runs"]:
         assert r["qp_ms"] > 0 and r["linearize_ms"] > 0 and r["sqp_iterations"]["median"] >= 1
     assert {p["name"] for p in res["peers"]} == set(peers)
+    # The RK4 peer flies our fastest N = 10 pair (backend and formulation), whichever won on this machine.
+    fastest = res["fastest"]["nn1/N10"]
+    (rk4,) = [p for p in res["peers"] if p["name"] == "rk4-sqp"]
+    assert (rk4["backend"], rk4["formulation"]) == (fastest["backend"], fastest["formulation"])
     assert set(res["ratio_vs"]) == set(peers) and all(v > 0 for v in res["ratio_vs"].values())
     bench_mpc.plot_horizons(res, tmp_path / "n.png")
     assert (tmp_path / "n.png").stat().st_size > 10_000
@@ -60,3 +64,15 @@ def test_repeats_keep_the_fastest_flight():
 def test_unknown_peer_is_an_error():
     with pytest.raises(ValueError, match="unknown peer"):
         bench_mpc.run_peer("acados", "nn1", 10, bench_mpc.bench_mission(10.0, 10.0), "nominal", "daqp")
+
+
+@pytest.mark.parametrize("backend,formulation", [("daqp", "condensed"), ("piqp", "sparse"), ("hpipm", "sparse")])
+def test_rk4_peer_flies_any_valid_pair(backend, formulation):
+    """Whichever pair is fastest on the machine (HPIPM: sparse only), the RK4 peer can fly it."""
+    from companion.core import hpipm
+
+    if backend == "hpipm" and not hpipm.available():
+        pytest.skip("HPIPM not installed")
+    entry = bench_mpc.run_peer("rk4-sqp", "nn1", 10, bench_mpc.bench_mission(22.0, 10.0), "nominal", backend,
+                               formulation=formulation)
+    assert entry["completed"] and (entry["backend"], entry["formulation"]) == (backend, formulation)

@@ -120,11 +120,15 @@ def run_one(model: str, horizon: int, backend: str, mission: Mission, scenario: 
 
 
 def run_peer(name: str, model: str, horizon: int, mission: Mission, scenario: str, backend: str,
-             repeat: int = 1) -> dict[str, Any]:
-    """``rk4-sqp``: the same SQP on the RK4 model; ``casadi-ipopt``: CasADi multiple shooting on eq. (3)."""
+             repeat: int = 1, formulation: str = "condensed") -> dict[str, Any]:
+    """``rk4-sqp``: the same SQP on the RK4 model; ``casadi-ipopt``: CasADi multiple shooting on eq. (3).
+
+    ``rk4-sqp`` runs with our fastest run's ``backend`` and ``formulation`` (a pair that is valid
+    together: HPIPM, say, solves the sparse QP only), so that only the prediction model differs.
+    """
     rk4 = RK4_MODEL[model]
     if name == "rk4-sqp":
-        summary, split, wall, medians = _best_of(repeat, lambda: _fly(rk4, horizon, backend, "condensed", mission,
+        summary, split, wall, medians = _best_of(repeat, lambda: _fly(rk4, horizon, backend, formulation, mission,
                                                                       scenario))
     elif name == "casadi-ipopt":
         from companion.bench.casadi_peer import CasadiNMPC
@@ -136,7 +140,7 @@ def run_peer(name: str, model: str, horizon: int, mission: Mission, scenario: st
                                                                       scenario, solver=make))
     else:
         raise ValueError(f"unknown peer {name!r}")
-    entry = _entry(model, horizon, backend if name == "rk4-sqp" else "ipopt", "condensed" if name == "rk4-sqp"
+    entry = _entry(model, horizon, backend if name == "rk4-sqp" else "ipopt", formulation if name == "rk4-sqp"
                    else "multiple-shooting", summary, split, wall)
     entry["tick_ms_median_of_each_repeat"] = medians
     entry["name"] = name
@@ -192,10 +196,10 @@ def run(models=("nn1", "nn2"), horizons=HORIZONS, backends=None, phase3_s: float
         for model in models:
             for N in peer_horizons:
                 ours = best.get(f"{model}/N{N}")
-                backend = ours["backend"] if ours else "daqp"
+                backend, formulation = (ours["backend"], ours["formulation"]) if ours else ("daqp", "condensed")
                 if progress:
                     progress(f"peer {name} {model} N={N}")
-                peer_runs.append(run_peer(name, model, N, mission, scenario, backend, repeat))
+                peer_runs.append(run_peer(name, model, N, mission, scenario, backend, repeat, formulation))
                 note(peer_runs[-1])
     # Growth with the horizon: each N's fastest median tick over N = 10's fastest (linear growth: N / 10).
     growth = {}
