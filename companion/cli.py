@@ -117,7 +117,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             print(f"\r  t = {t:6.0f} s  {phase:<12}", end="", file=sys.stderr, flush=True)
 
     summary, log = simulate(args.model, args.scenario, args.mission, horizon=args.horizon,
-                            qp_backend=args.qp_backend, progress=progress, encoding=args.encoding, tlog=args.tlog)
+                            qp_backend=args.qp_backend, progress=progress, encoding=args.encoding, tlog=args.tlog,
+                            controller={"input_delay_s": args.input_delay}, actuation_delay_s=args.actuation_delay)
     if not args.json:
         print("\r" + " " * 40 + "\r", end="", file=sys.stderr)
     if args.log:
@@ -185,6 +186,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         dither=False if args.no_dither else None, tlog_path=args.tlog, gcs=args.gcs, gcs_bind=args.gcs_bind,
         state_dir=args.state_dir, no_gcs=args.no_gcs, signing_key=args.signing_key,
         signing_passphrase_env=args.signing_passphrase_env, sign_vehicle_link=args.sign_vehicle_link or None,
+        input_delay_s=args.input_delay,
     )
     if args.json:
         print(json.dumps(summary, indent=1))
@@ -306,6 +308,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", help="write a CSV, one row per tick")
     p.add_argument("--plots", help="write the figures (PNG) into this folder")
     p.add_argument("--tlog", help="write the tick records and phase texts to this .tlog (see `companion report`)")
+    p.add_argument("--actuation-delay", type=float, default=0.0, metavar="S",
+                   help="the plant: each command acts this long after its sample (a slow link) [s]")
+    p.add_argument("--input-delay", type=float, metavar="S",
+                   help="the controller: compensate this delay from sample to command acting (overrides "
+                        "controller.toml's input_delay_s) [s]")
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("report", help="summary table and figures of a run from its .tlog")
@@ -348,6 +355,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep", action="store_true",
                    help="the vehicle's clock waits for us (a lockstep SITL): one command per sample, no deadline")
     p.add_argument("--no-dither", action="store_true", help="plain rounding of PWM / MANUAL_CONTROL commands")
+    p.add_argument("--input-delay", type=float, metavar="S",
+                   help="time from a state sample to its command acting on the vehicle, compensated by planning "
+                        "from the state predicted that far ahead (overrides controller.toml's input_delay_s) [s]")
     p.add_argument("--log", help="CSV, one row per tick (written as it goes)")
     p.add_argument("--summary", help="write the run's summary (JSON) here at the end")
     p.add_argument("--tlog", help="record the MAVLink traffic, both directions, to this .tlog")

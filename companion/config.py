@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.core.mission import Mission
-from companion.core.nmpc import NMPCSettings
+from companion.core.nmpc import MAX_INPUT_DELAY_S, NMPCSettings
 from companion.core.qp import check_backend
 from companion.core.references import SetpointSpec, TrajectorySpec
 from companion.core.schema import ConfigError, Section
@@ -146,6 +146,7 @@ def load_controller(model: str, path: str | Path | None = None, **overrides: Any
         underactuated_velocity_margin=pick("underactuated_velocity_margin", "vector", 4, nonnegative=True),
         qp_backend=pick("qp_backend", "string"),
         formulation=pick("formulation", "string", "condensed", choices=("condensed", "sparse")),
+        input_delay_s=pick("input_delay_s", "number", 0.0, nonnegative=True, maximum=MAX_INPUT_DELAY_S),
     )
     fields.update({k: v for k, v in overrides.items() if v is not None})
     try:

@@ -48,6 +48,7 @@ def run_companion(
     signing_key: str | None = None,
     signing_passphrase_env: str | None = None,
     sign_vehicle_link: bool | None = None,
+    input_delay_s: float | None = None,
 ) -> dict[str, Any]:
     """Fly ``mission`` with ``model`` against the vehicle; returns the run's summary.
 
@@ -64,7 +65,7 @@ def run_companion(
 
     params = load_vehicle()
     dt_model = load_dt_model(model, params)
-    ctrl = load_controller(Path(model).stem)
+    ctrl = load_controller(Path(model).stem, input_delay_s=input_delay_s)
     missions = {p.stem: load_mission(p) for p in sorted((CONFIG_DIR / "missions").glob("*.toml"))}
     chosen = mission if mission is not None else ("paper" if start else None)
     mis = load_mission(chosen) if chosen is not None else next(iter(missions.values()))

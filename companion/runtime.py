@@ -1177,7 +1177,7 @@ class Companion:
                     return self._fallback(), None
         except Exception as exc:  # noqa: BLE001 - a failed solve falls back, never stops the loop
             tau = self._fallback()
-            self.ap.observer.applied(sample.x, tau)
+            self.ap.sent(sample.t, sample.x, tau)
             self._note(f"tick at t={sample.t:.2f} s failed: {exc!r}; shifted previous plan")
             self._solver_health(False)
             return tau, None

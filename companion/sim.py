@@ -7,6 +7,7 @@ scenario's disturbance and faults) over the tick with the command held.
 from __future__ import annotations
 
 import csv
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -74,6 +75,7 @@ def simulate(
     solver=None,
     deadline_fraction: float | None = None,
     tlog=None,
+    actuation_delay_s: float = 0.0,
 ) -> tuple[dict[str, Any], SimLog]:
     """Run the mission; returns the summary (the ``--json`` object) and the per-tick log.
 
@@ -87,7 +89,12 @@ def simulate(
     ``tlog``: a path or a ``companion.link.mavlink.TlogWriter``: each tick's ``nmpc_tick`` record
     (docs/mavlink.md) and the phase STATUSTEXTs go into it as the companion sends them (system 1,
     component 1, stamped on the vehicle clock from now), for ``companion report``. Same results.
+    ``actuation_delay_s``: each command acts on the plant this long after the sample it answers (a
+    slow link; the previous command acts meanwhile). The controller compensates it only when its
+    ``input_delay_s`` says so (``controller={"input_delay_s": ...}``).
     """
+    if not 0.0 <= actuation_delay_s <= 10.0:
+        raise ValueError(f"actuation_delay_s must be in [0, 10] s, got {actuation_delay_s}")
     from companion.link.thrust import round_trip
 
     params = load_vehicle()
@@ -109,6 +116,8 @@ def simulate(
     k = 0
     completed = False
     recorder, own_writer = _tlog_recorder(tlog)
+    acting = np.zeros(4)
+    in_flight: deque[tuple[float, np.ndarray]] = deque()  # (time it starts to act, command)
     try:
         while True:
             t = k * T
@@ -130,7 +139,17 @@ def simulate(
             if t >= max_time_s:
                 break
             cmd = round_trip(out.tau, encoding, params.full_scale_array)
-            step = plant.step(cmd, T)
+            if actuation_delay_s > 0.0:
+                in_flight.append((t + actuation_delay_s, cmd))
+                s, end = t, t + T
+                while end - s > 1e-9:
+                    while in_flight and in_flight[0][0] <= s + 1e-9:
+                        acting = in_flight.popleft()[1]
+                    upto = min(end, in_flight[0][0]) if in_flight else end
+                    step = plant.step(acting, upto - s)
+                    s = upto
+            else:
+                step = plant.step(cmd, T)
             res = out.result
             rows.append(
                 [t, out.phase, *x, *step.tau_applied, *step.disturbance, *out.reference[:4], *out.d_hat,

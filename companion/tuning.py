@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
-from companion.core.nmpc import NMPCSettings
+from companion.core.nmpc import MAX_INPUT_DELAY_S, NMPCSettings
 from companion.core.plan import PlanLimits
 from companion.core.qp import controller_backends
 from companion.link.output import OUTPUTS
@@ -53,6 +53,8 @@ def param_specs(t: Tunables, speed_max: float, missions: list[str]) -> list[Para
         ParamSpec("NMPC_EPS", n.eps, 1e-6, 0.1, description="SQP step tolerance (fraction of tau_max)"),
         ParamSpec("NMPC_TR_INIT", n.trust_init, 1e-3, 2.0, description="initial trust region (fraction of tau_max)"),
         ParamSpec("NMPC_TR_MAX", n.trust_max, 1e-2, 10.0, description="largest trust region"),
+        ParamSpec("NMPC_DELAY", n.input_delay_s, 0.0, MAX_INPUT_DELAY_S,
+                  description="state sample to command acting [s]: plan from the state predicted there"),
         ParamSpec("FS_STATE_TMO", t.state_timeout_s, 0.1, 30.0, description="no state this long: neutral [s]"),
         ParamSpec("FS_DEADLINE", t.deadline_fraction, 0.05, 1.0, description="solve deadline, fraction of T"),
         ParamSpec("OUT_TRANSPORT", TRANSPORTS.index(t.transport), 0, len(TRANSPORTS) - 1, True,
@@ -87,6 +89,7 @@ def apply(values: dict[str, float], t: Tunables) -> Tunables:
         eps=values["NMPC_EPS"],
         trust_init=min(values["NMPC_TR_INIT"], values["NMPC_TR_MAX"]),
         trust_max=values["NMPC_TR_MAX"],
+        input_delay_s=values["NMPC_DELAY"],
     )
     limits = replace(t.limits, speed=values["MIS_SPEED"], accel=values["MIS_ACCEL"],
                      acceptance_m=values["MIS_ACC_RAD"])

@@ -30,17 +30,20 @@ def sitl_thread(scenario: str = "nominal", can=None, **options):
         assert not th.is_alive(), "the SITL did not stop"
 
 
-def fly_lockstep(ap, params, before_tick, max_wall_s: float = 120.0):
+def fly_lockstep(ap, params, before_tick=None, max_wall_s: float = 120.0, ticks: list | None = None,
+                 **sitl_options):
     """The companion flying ``ap``'s mission against a lockstep SITL thread (no ground-station link).
 
-    ``before_tick(comp)`` runs before each tick (to inject faults by tick count). Returns the companion,
-    whether the mission completed, and every thrust command it sent.
+    ``before_tick(comp)`` runs before each tick (to inject faults by tick count). ``ticks``: gets
+    (t, phase, x, reference now) of each tick that solved. ``sitl_options`` go to :func:`sitl_thread`
+    (``link_latency_ms=...``). Returns the companion, whether the mission completed, and every thrust
+    command it sent.
     """
     from companion.ground import GcsConfig
     from companion.runtime import Companion, CompanionConfig
 
     start = np.r_[ap.runner.mission.start_position, 0, 0, 0, 0, 0]
-    with sitl_thread("nominal", lockstep=True, initial=start) as v:
+    with sitl_thread(sitl_options.pop("scenario", "nominal"), lockstep=True, initial=start, **sitl_options) as v:
         comp = Companion(CompanionConfig(vehicle_address=v.ep.address, lockstep=True, gcs=GcsConfig(enabled=False)),
                          ap, params.full_scale_array)
         sent = []
@@ -49,8 +52,12 @@ def fly_lockstep(ap, params, before_tick, max_wall_s: float = 120.0):
         real_tick = comp._tick
 
         def tick(sample):
-            before_tick(comp)
-            return real_tick(sample)
+            if before_tick is not None:
+                before_tick(comp)
+            tau, out = real_tick(sample)
+            if ticks is not None and out is not None and not out.finished:
+                ticks.append((sample.t, out.phase, np.array(sample.x), np.array(out.reference)))
+            return tau, out
 
         comp._tick = tick
         done = comp.run(start=True, max_wall_s=max_wall_s)

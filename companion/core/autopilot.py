@@ -2,11 +2,20 @@
 
 The companion process (over MAVLink or CAN) and the in-process simulation both drive this object:
 ``tick(t, x)`` with the vehicle's clock and state in, the thrust out.
+
+Delay compensation (``NMPCSettings.input_delay_s`` = d > 0): a command computed from the sample taken
+at t acts on the vehicle only from t + d (state uplink, solve, command downlink). The tick then plans
+from where the vehicle will be at t + d: the measured state is carried forward through eq. (3) (RK4)
+under the commands already sent that act in [t, t + d] (each from its own tick time + d, with the
+disturbance estimate added), and the horizon's references are taken at t + d + j T. The observer works
+on these predicted states too, so what the forward prediction gets wrong is estimated as disturbance
+like any other model error. d = 0 is the paper's controller, unchanged.
 """
 
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -14,6 +23,7 @@ import numpy as np
 from companion.core.dtmodel import DTModel
 from companion.core.dynamics import Dynamics
 from companion.core.estimation import InputDisturbanceObserver
+from companion.core.integrators import rk4_step
 from companion.core.mission import Mission, MissionRunner, PhaseEvent
 from companion.core.nmpc import NNSQP, NMPCSettings, SolveResult
 from companion.core.vehicle import VehicleParams
@@ -31,6 +41,12 @@ class TickOutput:
     result: SolveResult | None
     events: list[PhaseEvent] = field(default_factory=list)
     finished: bool = False
+    #: The state the tick planned from: the measured one, or with a delay the prediction at t + d.
+    planned_from: np.ndarray | None = None
+
+
+#: RK4 substep of the forward prediction through the delay [s] (eq. (3) is slow: 4 steps for 0.4 s).
+DELAY_STEP_S = 0.1
 
 
 class Autopilot:
@@ -53,6 +69,8 @@ class Autopilot:
         self.observer = InputDisturbanceObserver(model, observer_gain, np.asarray(observer_bound))
         self.runner = MissionRunner(mission)
         self.failed_axes: set[int] = set()
+        # Commands sent, as (vehicle time of the tick, tau): those still acting within the delay.
+        self._sent: deque[tuple[float, np.ndarray]] = deque(maxlen=64)
 
     def set_failed_axes(self, axes: set[int]) -> None:
         self.failed_axes = set(axes)
@@ -84,10 +102,80 @@ class Autopilot:
             self.observer.forget()
         return tau
 
+    def sent(self, t: float, x: np.ndarray | None, tau: np.ndarray) -> None:
+        """``tau`` went out in answer to the sample (``t``, ``x``) without a tick's solve (a fallback).
+
+        Keeps the observer's prediction and the delay's command history right; ``x`` None or not finite:
+        the observer forgets its prediction instead.
+        """
+        tau = np.asarray(tau, dtype=float)
+        self._record(t, tau)
+        if x is not None and np.all(np.isfinite(x)):
+            self.observer.applied(x, tau if self.delay <= 0.0 else self._mean_acting(t, t + self.model.T))
+        else:
+            self.observer.forget()
+
     def resume(self) -> None:
         """After a gap in the ticks (failsafe, lost samples): no stale warm start or prediction."""
         self.mpc.reset()
         self.observer.forget()
+        self._sent.clear()  # the failsafe's neutral was acting meanwhile, not our last plan
+
+    @property
+    def delay(self) -> float:
+        return self.settings.input_delay_s
+
+    def _record(self, t: float, tau: np.ndarray) -> None:
+        self._sent.append((float(t), np.array(tau, dtype=float)))
+        while len(self._sent) > 1 and self._sent[1][0] + self.delay <= t:  # superseded before t
+            self._sent.popleft()
+
+    def _acting(self, t0: float, t1: float) -> list[tuple[float, np.ndarray]]:
+        """The commands acting on the vehicle in [t0, t1): (duration, tau) in order.
+
+        The command sent at tick time t_j acts from t_j + d until the next one does; before the first
+        (or after a gap) nothing of ours acts: zero thrust.
+        """
+        d = self.delay
+        starts: list[tuple[float, np.ndarray]] = [(t0, np.zeros(4))]
+        for t_j, tau_j in self._sent:
+            begin = t_j + d
+            if begin <= t0 + 1e-9:
+                starts[0] = (t0, tau_j)
+            elif begin < t1 - 1e-9:
+                starts.append((begin, tau_j))
+        ends = [b for b, _ in starts[1:]] + [t1]
+        return [(e - b, tau) for (b, tau), e in zip(starts, ends) if e - b > 1e-9]
+
+    def _mean_acting(self, t0: float, t1: float) -> np.ndarray:
+        """The time-weighted mean of the commands acting in [t0, t1): the observer's input over a step.
+
+        With no delay, the command just sent. With one, the step holds the previous command for d and
+        this one for T - d; the model takes one input per step, so it gets their mean (exact for the
+        part of the response that is linear in the input over a step).
+        """
+        parts = self._acting(t0, t1)
+        return sum(span * tau for span, tau in parts) / max(t1 - t0, 1e-12)
+
+    def ahead(self, t: float, x: np.ndarray) -> tuple[float, np.ndarray]:
+        """(t + d, the state predicted there) from the sample (``t``, ``x``); (t, x) when d = 0.
+
+        Eq. (3) by RK4 under the commands acting in [t, t + d), each with the disturbance estimate
+        added (failed thrusters give nothing).
+        """
+        d = self.delay
+        x = np.asarray(x, dtype=float)
+        if d <= 0.0:
+            return t, x
+        failed = sorted(self.failed_axes)
+        y = x.copy()
+        for span, tau_j in self._acting(t, t + d):
+            u = tau_j + self.observer.d_hat
+            u[failed] = 0.0
+            n = max(1, int(np.ceil(span / DELAY_STEP_S - 1e-9)))
+            for _ in range(n):
+                y = rk4_step(self.dynamics, y, u, span / n)
+        return t + d, y
 
     def tick(self, t: float, x: np.ndarray, budget_s: float | None = None) -> TickOutput:
         """Compute the thrust for the state ``x`` (8,) measured at vehicle time ``t`` [s].
@@ -105,16 +193,24 @@ class Autopilot:
             events += self.runner.update(t, x)
         runner = self.runner
         if runner.finished:
-            self.observer.applied(x, np.zeros(4))
+            self.sent(t, x, np.zeros(4))
             return TickOutput(np.zeros(4), np.full(8, np.nan), runner.index, runner.spec.name, runner.kind,
                               self.observer.d_hat.copy(), 1e3 * (time.perf_counter() - t0), None, events, True)
+        # The observer works on what was measured; the plan starts where this tick's command starts to
+        # act: at t + d, from the state predicted there (the same as measured when d = 0).
         d_hat = self.observer.update(x)
+        t_plan, x_plan = self.ahead(t, x)
+        if not np.all(np.isfinite(x_plan)):
+            raise ValueError("the state predicted through the input delay is not finite")
         N, T = self.settings.horizon, self.model.T
-        x_ref, accel, ref_now = runner.references(t, N, T, float(x[3]))
+        x_ref, accel, ref_now = runner.references(t_plan, N, T, float(x_plan[3]))
+        if t_plan != t:
+            ref_now = runner.reference_now(t, float(x[3]))  # what the measured state is compared with
         # Feed-forward u_d: the thrust that makes the model follow the reference, less the disturbance.
         u_ref = self.dynamics.inverse(x_ref, accel) - d_hat
         deadline = None if budget_s is None else t0 + budget_s
-        result = self.mpc.solve(x, x_ref, d_hat, runner.kind, u_ref, self.observer.offset, deadline)
-        self.observer.applied(x, result.tau)
+        result = self.mpc.solve(x_plan, x_ref, d_hat, runner.kind, u_ref, self.observer.offset, deadline)
+        self._record(t, result.tau)
+        self.observer.applied(x, result.tau if self.delay <= 0.0 else self._mean_acting(t, t + T))
         return TickOutput(result.tau, ref_now, runner.index, runner.spec.name, runner.kind, d_hat,
-                          1e3 * (time.perf_counter() - t0), result, events)
+                          1e3 * (time.perf_counter() - t0), result, events, planned_from=x_plan)

@@ -41,6 +41,10 @@ RESTORE_REG = 1e-8
 FORMULATIONS = ("condensed", "sparse")
 
 
+#: The longest input delay compensated [s]: beyond it a forward prediction through eq. (3) is a guess.
+MAX_INPUT_DELAY_S = 2.0
+
+
 @dataclass(frozen=True)
 class NMPCSettings:
     """Controller configuration (see config/controller.toml).
@@ -60,6 +64,9 @@ class NMPCSettings:
             disturbance jump; without that thruster it cannot be enforced and only hampers tracking.
         qp_backend: qpsolvers backend name.
         formulation: ``condensed`` (dense QP in dU, for small N) or ``sparse`` (dU and dX, banded).
+        input_delay_s: time from a state sample to its command acting on the vehicle [s] (state
+            uplink + solve + command downlink); the tick plans from the state predicted that far ahead
+            (companion/core/autopilot.py). 0: no compensation, the paper's controller.
     """
 
     horizon: int = 10
@@ -78,6 +85,7 @@ class NMPCSettings:
     underactuated_velocity_margin: tuple[float, float, float, float] | None = None
     qp_backend: str = "daqp"
     formulation: str = "condensed"
+    input_delay_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
@@ -90,6 +98,8 @@ class NMPCSettings:
             raise ValueError("need 0 < trust_min <= trust_init <= trust_max")
         if not 0 <= self.input_margin < 1:
             raise ValueError("input_margin must be in [0, 1)")
+        if not 0.0 <= self.input_delay_s <= MAX_INPUT_DELAY_S:  # False for NaN too
+            raise ValueError(f"input_delay_s must be in [0, {MAX_INPUT_DELAY_S:g}] s, got {self.input_delay_s}")
         check_backend(self.qp_backend)
         if self.formulation not in FORMULATIONS:
             raise ValueError(f"formulation must be one of {', '.join(FORMULATIONS)}, got {self.formulation!r}")
