@@ -6,7 +6,8 @@
   scenario) flown by ``companion run --start --lockstep`` against ``sitl run --lockstep`` as two
   processes on loopback, with no fault and with each fault of ``MATRIX`` injected by the SITL from the
   start (``sitl run --link-*``): packet loss 1 / 5 / 20 %, duplication 5 %, reordering 5 %, one-way
-  latency 50 / 200 ms, and outages of 2 s and 10 s that start at a fixed vehicle time mid-Phase 3 (the
+  latency 50 / 200 ms (and 200 ms with the companion's ``--input-delay`` set to the round trip,
+  ``latency-compensated``), and outages of 2 s and 10 s that start at a fixed vehicle time mid-Phase 3 (the
   baseline's Phase 3 start plus half of ``phase3_s``). One entry per run: ``fault``, ``level`` (and its
   ``unit``), ``completed``, ``max_3d_err_m`` (Phase 3, after the summary's settling window),
   ``ratio_to_baseline``, ``failsafes`` (the companion's failsafe events), ``end_3d_err_m`` (the largest
@@ -51,6 +52,7 @@ MATRIX: tuple[tuple[str, float, str], ...] = (
     ("reorder", 0.05, "fraction"),
     ("latency", 50.0, "ms one way"),
     ("latency", 200.0, "ms one way"),
+    ("latency-compensated", 200.0, "ms one way"),
     ("outage", 2.0, "s"),
     ("outage", 10.0, "s"),
 )
@@ -115,7 +117,7 @@ def _fault_args(fault: str, level: float, outage_at: float | None) -> list[str]:
         return ["--link-dup", f"{level:g}"]
     if fault == "reorder":
         return ["--link-reorder", f"{level:g}"]
-    if fault == "latency":
+    if fault in ("latency", "latency-compensated"):
         return ["--link-latency-ms", f"{level:g}"]
     if fault == "outage":
         if outage_at is None:
@@ -124,8 +126,15 @@ def _fault_args(fault: str, level: float, outage_at: float | None) -> list[str]:
     raise ValueError(f"unknown link fault {fault!r}")
 
 
+def _companion_args(fault: str, level: float) -> list[str]:
+    """The companion's own options for a fault: the compensated latency gets the round trip as its delay."""
+    if fault == "latency-compensated":
+        return ["--input-delay", f"{2e-3 * level:g}"]
+    return []
+
+
 def fly(model: str, mission: Path, sitl_args: list[str], work: Path, timeout_s: float = 1800.0,
-        scenario: str = SCENARIO) -> dict[str, Any]:
+        scenario: str = SCENARIO, companion_args: list[str] | None = None) -> dict[str, Any]:
     """One lockstep run (SITL and companion as processes); the companion's summary and the SITL's
     "stopped" line (``{"summary": ..., "sitl": ..., "wall_s": ..., "error": ...}``)."""
     work.mkdir(parents=True, exist_ok=True)
@@ -141,7 +150,7 @@ def fly(model: str, mission: Path, sitl_args: list[str], work: Path, timeout_s: 
         cmd = [sys.executable, "-u", "-m", "companion.cli", "run", "--vehicle", f"{host}:{port}", "--model", model,
                "--mission", str(mission), "--start", "--lockstep", "--no-gcs", "--quiet",
                "--state-dir", str(work / "state"), "--summary", str(summary_path), "--tlog", str(work / "run.tlog"),
-               "--log", str(work / "ticks.csv")]
+               "--log", str(work / "ticks.csv"), *(companion_args or [])]
         try:
             comp = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
             stderr = comp.stderr
@@ -246,7 +255,7 @@ def link_matrix(model: str = "nn1", phase3_s: float = DEFAULT_PHASE3_S, matrix=M
                                 "max_3d_err_m": None, "ratio_to_baseline": None, "failsafes": None,
                                 "error": str(exc)})
                 continue
-            run = fly(model, mission, args, Path(tmp) / f"run{i}")
+            run = fly(model, mission, args, Path(tmp) / f"run{i}", companion_args=_companion_args(fault, level))
             e = _entry(fault, level, unit, run)
             if fault == "none":
                 base_err = e["max_3d_err_m"]

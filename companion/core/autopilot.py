@@ -6,10 +6,11 @@ The companion process (over MAVLink or CAN) and the in-process simulation both d
 Delay compensation (``NMPCSettings.input_delay_s`` = d > 0): a command computed from the sample taken
 at t acts on the vehicle only from t + d (state uplink, solve, command downlink). The tick then plans
 from where the vehicle will be at t + d: the measured state is carried forward through eq. (3) (RK4)
-under the commands already sent that act in [t, t + d] (each from its own tick time + d, with the
-disturbance estimate added), and the horizon's references are taken at t + d + j T. The observer works
-on these predicted states too, so what the forward prediction gets wrong is estimated as disturbance
-like any other model error. d = 0 is the paper's controller, unchanged.
+under the commands already sent that act in [t, t + d) (each from its own tick time + d, with the
+disturbance estimate added), and the horizon's references are taken at t + d + j T. The observer stays
+on the measured states, with the time-weighted mean of the commands that acted over each step as its
+input: fed the predicted states, it would estimate a bias that its own d_hat put there (it drifted to
+8 N in a nominal set-point phase). d = 0 is the paper's controller, bit for bit.
 """
 
 from __future__ import annotations
