@@ -90,9 +90,6 @@ class CasadiNMPC:
     def reset(self) -> None:
         self._prev = None
 
-    def advance_plan(self) -> np.ndarray:
-        return np.zeros(4)
-
     def solve(self, x0, x_ref, d_hat, kind="trajectory", u_ref=None, offset=None, deadline=None) -> SolveResult:
         N = self.N
         t0 = time.perf_counter()

@@ -64,7 +64,7 @@ class Autopilot:
         self.model = model
         self.params = params
         self.settings = settings
-        # ``mpc``: any object with NNSQP's solve / set_failed_axes / reset / advance_plan (a benchmark peer).
+        # ``mpc``: any object with NNSQP's solve / set_failed_axes / reset (a benchmark peer).
         self.mpc = mpc if mpc is not None else NNSQP(model, params, settings)
         self.dynamics = Dynamics(params)
         self.observer = InputDisturbanceObserver(model, observer_gain, np.asarray(observer_bound))
@@ -90,18 +90,6 @@ class Autopilot:
         self.mpc = NNSQP(self.model, self.params, settings)
         if self.failed_axes:
             self.mpc.set_failed_axes(self.failed_axes)
-
-    def fallback(self, x: np.ndarray | None = None) -> np.ndarray:
-        """The thrust of a tick that could not solve (in time): the previous plan, shifted by one.
-
-        ``x``: the tick's state, when known and finite, so the observer's next prediction stays right.
-        """
-        tau = self.mpc.advance_plan()
-        if x is not None and np.all(np.isfinite(x)):
-            self.observer.applied(x, tau)
-        else:
-            self.observer.forget()
-        return tau
 
     def sent(self, t: float, x: np.ndarray | None, tau: np.ndarray) -> None:
         """``tau`` went out in answer to the sample (``t``, ``x``) without a tick's solve (a fallback).

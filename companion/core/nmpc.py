@@ -183,14 +183,6 @@ class NNSQP:
         """Forget the warm start (the next tick starts from a feasible initial sequence)."""
         self._plan = None
 
-    def advance_plan(self) -> np.ndarray:
-        """A tick without a solve (fallback): shift the plan and return its first input (zero if none)."""
-        shifted = self.shifted_plan()
-        if shifted is None:
-            return np.zeros(4)
-        self._plan = shifted
-        return _clip(shifted[0], self._tau_limit)
-
     def shifted_plan(self) -> np.ndarray | None:
         """Step (i) of Algorithm 2: the previous plan shifted by one, its last input repeated."""
         if self._plan is None:
