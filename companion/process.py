@@ -138,7 +138,7 @@ def run_companion(
         wall_s=time.monotonic() - wall0,
         counters=vars(comp.counters),
         link={"rx_messages": comp.ep.stats.rx_messages, "rx_bad": comp.ep.stats.rx_bad,
-              "tx_messages": comp.ep.stats.tx_messages},
+              "tx_messages": comp.ep.stats.tx_messages, "round_trip_s": comp.round_trip.summary()},
         events=[e["text"] for e in comp.events],
         tlog=tlog_path,
         gcs=vars(comp.gcs.counters) if comp.gcs is not None else None,

@@ -57,6 +57,7 @@ from companion.link.can import CanSettings
 from companion.link.mavlink import Address, Endpoint, Received, mav, parse_address
 from companion.link.output import OUTPUTS, Output, make_output
 from companion.link.telemetry import phase_event_text, tick_record
+from companion.link.timesync import RoundTrip
 from companion.persist import atomic_write_json, load_json
 from companion.tuning import Tunables, apply, make_table
 
@@ -252,6 +253,8 @@ RESTART_JUMP_S = 2.0
 RESTART_NEAR_ZERO_S = 30.0
 #: Timed messages in a row from the new base that confirm a restart (one odd message is not one).
 RESTART_CONFIRM = 3
+#: The input-delay hint (measured round trip + solve against NMPC_DELAY) at most this often [s].
+DELAY_HINT_PERIOD_S = 60.0
 #: Consecutive ticks without a usable solve before the QP backend is swapped, then before safe mode.
 SOLVER_SWAP_AFTER = 3
 SOLVER_SAFE_AFTER = 6
@@ -309,6 +312,10 @@ class Companion:
         self._bad_pending: str | None = None
         self._last_sample_t = -math.inf
         self._rate = 1.0  # vehicle seconds per wall second (a SITL may run faster than real time)
+        # TIMESYNC round trips to the vehicle (real time only: in lockstep wall time says nothing).
+        self.round_trip = RoundTrip()
+        self._solve_s = 0.0  # a running mean of the solve time, for the input-delay hint
+        self._delay_hint_at = -math.inf
         self._acks: dict[int, int] = {}
         self._ack_cv = threading.Condition(self._lock)
         self.vehicle_heartbeat: float | None = None
@@ -467,6 +474,9 @@ class Companion:
         while not self._stop.is_set():
             self.ep.send(self.ep.encoder.heartbeat_encode(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID,
                                                           0, 0, mav.MAV_STATE_ACTIVE))
+            if not self.cfg.lockstep:
+                self.ep.send(self.ep.encoder.timesync_encode(0, self.round_trip.request()))
+                self._delay_hint()
             if self.gcs is not None:
                 try:
                     self.gcs.heartbeat()
@@ -522,6 +532,8 @@ class Companion:
                 self.origin = Origin(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
         elif kind == "STATUSTEXT":
             pass
+        elif kind == "TIMESYNC":
+            self.round_trip.answer(int(msg.tc1), int(msg.ts1))
         else:
             try:
                 sample = self.assembler.take(rx)
@@ -1095,8 +1107,12 @@ class Companion:
         t_ms = int(1e3 * sample.t) & 0xFFFFFFFF
         err = float(np.linalg.norm(sample.x[:3] - out.reference[:3]))
         solve_ms = 1e3 * (time.monotonic() - sample.rx_time)
+        self._solve_s += 0.1 * (1e-3 * solve_ms - self._solve_s)
         values = {b"solve_ms": solve_ms,
                   b"sqp_it": float(out.result.iterations if out.result is not None else 0)}
+        rtt = self.round_trip.median_s
+        if rtt is not None:
+            values[b"link_rtt"] = rtt
         if np.isfinite(err):
             values[b"err_3d"] = err
         for name, value in values.items():
@@ -1117,6 +1133,23 @@ class Companion:
             gcs.send(record)
         elif self.tlog is not None:
             self.tlog.write(self.ep.pack(record))  # no ground station: the record still goes in the log
+
+    def _delay_hint(self) -> None:
+        """Say so (once a minute) when the measured delay and NMPC_DELAY disagree by much.
+
+        A command acts about one round trip plus the solve after its sample was taken
+        (companion/link/timesync.py); a gap of more than 0.1 T (at least 50 ms) is worth a word.
+        """
+        rtt = self.round_trip.median_s
+        if rtt is None or self.round_trip.count < 5:
+            return
+        measured = rtt + self._solve_s
+        configured = self.ap.settings.input_delay_s
+        now = time.monotonic()
+        if abs(measured - configured) > max(0.05, 0.1 * self.T) and now >= self._delay_hint_at:
+            self._delay_hint_at = now + DELAY_HINT_PERIOD_S  # the figures change: limited by time, not text
+            self.statustext(f"link: round trip {rtt:.2f} s + solve {1e3 * self._solve_s:.0f} ms; "
+                            f"NMPC_DELAY {configured:.2f} s, {measured:.2f} would match", mav.MAV_SEVERITY_NOTICE)
 
     def _solver_health(self, ok: bool) -> None:
         """Count ticks without a usable solve: swap the QP backend after a few, then go to safe mode

@@ -529,6 +529,10 @@ class SitlVehicle:
         elif kind == "SET_MODE":
             result = self._set_mode(int(msg.custom_mode), int(msg.base_mode))
             self._send(self.ep.encoder.command_ack_encode(mav.MAVLINK_MSG_ID_SET_MODE, result), rx.addr)
+        elif kind == "TIMESYNC" and msg.tc1 == 0:
+            # A request, answered as ArduPilot does: our clock [ns] in tc1, the request's ts1 echoed (the
+            # sender's round trip, through the link's latency like any other reply).
+            self._send(self.ep.encoder.timesync_encode(max(1, self.t_us * 1000), msg.ts1), rx.addr)
 
     def _forward(self, rx: Received) -> None:
         others = [a for a in self.ep.peers if a != rx.addr]
