@@ -59,43 +59,15 @@ def test_sitl_answers_timesync_through_its_latency():
     assert answer.tc1 > 0  # the vehicle's clock in ns
 
 
-def test_companion_measures_its_round_trip_and_says_when_nmpc_delay_is_off():
-    from companion.ground import GcsConfig
-    from companion.runtime import Companion, CompanionConfig
-
-    ctrl = load_controller("nn1")
-    ap = Autopilot(load_dt_model("nn1", PARAMS), PARAMS, ctrl.nmpc, load_mission("paper"), ctrl.observer_gain,
-                   ctrl.observer_bound)
-    with sitl_thread(speedup=1.0, link_latency_ms=100.0) as v:
-        comp = Companion(CompanionConfig(vehicle_address=v.ep.address, gcs=GcsConfig(enabled=False)), ap,
-                         PARAMS.full_scale_array)
-        comp.start()
-        try:
-            end = time.monotonic() + 15.0
-            while time.monotonic() < end and not any("NMPC_DELAY" in e["text"] for e in comp.events):
-                time.sleep(0.1)
-        finally:
-            comp.stop()
-            for th in comp._threads:
-                th.join(timeout=3)
-            comp.ep.close()
-    rtt = comp.round_trip.median_s
-    assert rtt is not None and comp.round_trip.count >= 5
-    assert 0.17 < rtt < 0.35, rtt  # 100 ms each way
-    hints = [e for e in comp.events if "NMPC_DELAY" in e["text"]]
-    assert len(hints) == 1 and hints[0]["severity"] == mav.MAV_SEVERITY_NOTICE
-    assert "NMPC_DELAY 0.00 s" in hints[0]["text"]
-
-
-def test_no_hint_when_nmpc_delay_matches():
-    """With NMPC_DELAY at the measured round trip plus solve, nothing is said."""
+def _companion_against_slow_sitl(input_delay_s: float, done) -> object:
+    """A real-time companion (not flying) against a SITL with 100 ms each way, until ``done(comp)`` or 15 s."""
     from dataclasses import replace
 
     from companion.ground import GcsConfig
     from companion.runtime import Companion, CompanionConfig
 
     ctrl = load_controller("nn1")
-    ap = Autopilot(load_dt_model("nn1", PARAMS), PARAMS, replace(ctrl.nmpc, input_delay_s=0.2),
+    ap = Autopilot(load_dt_model("nn1", PARAMS), PARAMS, replace(ctrl.nmpc, input_delay_s=input_delay_s),
                    load_mission("paper"), ctrl.observer_gain, ctrl.observer_bound)
     with sitl_thread(speedup=1.0, link_latency_ms=100.0) as v:
         comp = Companion(CompanionConfig(vehicle_address=v.ep.address, gcs=GcsConfig(enabled=False)), ap,
@@ -103,12 +75,32 @@ def test_no_hint_when_nmpc_delay_matches():
         comp.start()
         try:
             end = time.monotonic() + 15.0
-            while time.monotonic() < end and comp.round_trip.count < 7:
+            while time.monotonic() < end and not done(comp):
                 time.sleep(0.1)
         finally:
             comp.stop()
             for th in comp._threads:
                 th.join(timeout=3)
             comp.ep.close()
+    return comp
+
+
+def _hints(comp) -> list:
+    return [e for e in comp.events if "NMPC_DELAY" in e["text"]]
+
+
+def test_companion_measures_its_round_trip_and_says_when_nmpc_delay_is_off():
+    comp = _companion_against_slow_sitl(0.0, lambda c: bool(_hints(c)))
+    rtt = comp.round_trip.median_s
+    assert rtt is not None and comp.round_trip.count >= 5
+    assert 0.17 < rtt < 0.35, rtt  # 100 ms each way
+    hints = _hints(comp)
+    assert len(hints) == 1 and hints[0]["severity"] == mav.MAV_SEVERITY_NOTICE
+    assert "NMPC_DELAY 0.00 s" in hints[0]["text"]
+
+
+def test_no_hint_when_nmpc_delay_matches():
+    """With NMPC_DELAY at the measured round trip plus solve, nothing is said."""
+    comp = _companion_against_slow_sitl(0.2, lambda c: c.round_trip.count >= 7)
     assert comp.round_trip.count >= 7
-    assert not [e for e in comp.events if "NMPC_DELAY" in e["text"]]
+    assert not _hints(comp)
