@@ -787,7 +787,7 @@ class Companion:
                 return mav.MAV_RESULT_TEMPORARILY_REJECTED
             ok = self.arm_and_manual()
             if ok:
-                self._queue(lambda sample: self.ap.resume())
+                self._queue(lambda sample: self.ap.resume(neutral=True))  # disarmed: nothing acted
             return mav.MAV_RESULT_ACCEPTED if ok else mav.MAV_RESULT_FAILED
         res = self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
         if res == mav.MAV_RESULT_ACCEPTED:
@@ -1008,11 +1008,11 @@ class Companion:
                 self._clock_reset.clear()
                 t_start = last_tick_t = None
                 self._pending = None
-                self.ap.resume()
+                self.ap.resume(neutral=True)
             if self.failsafe is not None:
                 self.statustext(f"failsafe cleared ({self.failsafe}): control resumed", mav.MAV_SEVERITY_NOTICE)
                 self.failsafe = None
-                self.ap.resume()
+                self.ap.resume(neutral=True)
             if t_start is None:
                 t_start, next_tick = sample.t, sample.t
             if sample.t >= next_tick - 1e-6:
@@ -1020,7 +1020,7 @@ class Companion:
                 active = self._active()
                 if not active:
                     if was_active:
-                        self.ap.resume()
+                        self.ap.resume(neutral=True)
                     was_active = False
                     command = np.zeros(4)
                     if self.cfg.lockstep:  # idle time runs at real time, not as fast as we can answer
@@ -1036,7 +1036,7 @@ class Companion:
                     continue
                 idle_pace = None
                 if not was_active:
-                    self.ap.resume()
+                    self.ap.resume(neutral=True)
                     was_active = True
                 with self._lock:
                     reported = self._failed_reported
@@ -1054,6 +1054,7 @@ class Companion:
                 elif self.safe_mode is not None and self.counters.ticks % SAFE_RETRY_TICKS:
                     self.counters.ticks += 1
                     command = np.zeros(4)  # safe mode: neutral; a solve is tried every few ticks
+                    self.ap.record_command(sample.t, command)
                 else:
                     if self._pending is not None:  # it finished late: its prediction is stale
                         self._pending = None
@@ -1063,6 +1064,7 @@ class Companion:
                     command, out = self._tick(sample)
                     if self.safe_mode is not None:
                         command = np.zeros(4)
+                        self.ap.record_command(sample.t, command)
                     if out is not None and out.finished:
                         self.completed = not self.ap.runner.failed
                         if self.exit_on_complete:

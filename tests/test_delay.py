@@ -130,3 +130,37 @@ def test_compensation_over_udp_with_link_latency():
         assert len(errs) > 50
         worst[delay] = max(errs)
     assert worst[0.4] < 0.6 * worst[0.0], worst
+
+
+def test_what_acts_within_the_delay_follows_what_was_sent():
+    """ahead() integrates the commands actually sent: a recorded one from its time + d, neutral after
+    a failsafe or idle spell (resume(neutral=True)), and the last commands after lost samples (resume())."""
+    from companion.config import load_mission
+    from companion.core.integrators import integrate_rk4
+
+    d = 0.4
+    ctrl = load_controller("nn1", input_delay_s=d)
+    ap = Autopilot(load_dt_model("nn1", PARAMS), PARAMS, ctrl.nmpc, load_mission("paper"), ctrl.observer_gain,
+                   ctrl.observer_bound)
+    x = np.r_[0.0, 0.0, 5.0, 0.3, 0.2, 0.0, 0.0, 0.0]
+    push, pull = np.array([40.0, 0.0, 5.0, 0.0]), np.array([-20.0, 0.0, 0.0, 0.0])
+    dyn = ap.dynamics
+
+    def expect(parts):  # [(duration, tau)] from x
+        y = x
+        for span, tau in parts:
+            y = integrate_rk4(dyn, y, tau, span, 0.1)
+        return y
+
+    ap.record_command(10.0, push)
+    ap.record_command(10.2, pull)  # acts from 10.6: after the window below starts at 10.5
+    t_plan, y = ap.ahead(10.5, x)
+    assert t_plan == pytest.approx(10.9)
+    np.testing.assert_allclose(y, expect([(0.1, push), (0.3, pull)]), atol=1e-9)
+    ap.resume()  # lost samples: what was sent still acts
+    np.testing.assert_allclose(ap.ahead(10.5, x)[1], y, atol=1e-12)
+    ap.resume(neutral=True)  # a failsafe sent neutral meanwhile
+    np.testing.assert_allclose(ap.ahead(10.5, x)[1], expect([(0.4, np.zeros(4))]), atol=1e-9)
+    ap.set_failed_axes({0})
+    ap.record_command(20.0, push)
+    np.testing.assert_allclose(ap.ahead(20.4, x)[1], expect([(0.4, push * [0, 1, 1, 1])]), atol=1e-9)

@@ -15,6 +15,7 @@ input: fed the predicted states, it would estimate a bias that its own d_hat put
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -104,11 +105,22 @@ class Autopilot:
         else:
             self.observer.forget()
 
-    def resume(self) -> None:
-        """After a gap in the ticks (failsafe, lost samples): no stale warm start or prediction."""
+    def resume(self, neutral: bool = False) -> None:
+        """After a gap in the ticks (failsafe, lost samples): no stale warm start or prediction.
+
+        ``neutral``: zero thrust was sent meanwhile (a failsafe, an idle spell, a vehicle restart), so
+        that is what acts within the next tick's delay. Otherwise the commands sent still act.
+        """
         self.mpc.reset()
         self.observer.forget()
-        self._sent.clear()  # the failsafe's neutral was acting meanwhile, not our last plan
+        if neutral:
+            self._sent.clear()
+            self._sent.append((-math.inf, np.zeros(4)))
+
+    def record_command(self, t: float, tau: np.ndarray) -> None:
+        """``tau`` was sent at vehicle time ``t`` instead of a tick's result (neutral in safe mode, say):
+        it is what acts from t + d. The observer is not told (see :meth:`sent` for that)."""
+        self._record(t, np.asarray(tau, dtype=float))
 
     @property
     def delay(self) -> float:
