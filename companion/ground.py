@@ -170,6 +170,7 @@ class GroundCounters:
     replay_refused: int = 0
     setup_signing_refused: int = 0
     key_changes: int = 0
+    timesync: int = 0  # TIMESYNC requests answered
 
 
 class GroundLink:
@@ -358,6 +359,11 @@ class GroundLink:
         elif kind == "FILE_TRANSFER_PROTOCOL":
             if msg.target_system == self.ep.system_id and msg.target_component in (0, self.ep.component_id):
                 self.ftp_nak(rx)
+        elif kind == "TIMESYNC" and msg.tc1 == 0:
+            # Answered as ArduPilot does (MAVROS and other ground software sync their clock to ours):
+            # tc1 = our clock [ns], the vehicle's, on which our messages are stamped; ts1 echoed.
+            self.counters.timesync += 1
+            self.ep.send(self.ep.encoder.timesync_encode(self.comp.vehicle_clock_ns(), msg.ts1), rx.addr)
 
     def ftp_nak(self, rx: Received) -> None:
         """We serve no files: NAK any MAVLink FTP request at once, so that a ground station that tries

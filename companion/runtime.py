@@ -594,6 +594,16 @@ class Companion:
         else:
             self.counters.implausible_times += 1
 
+    def vehicle_clock_ns(self) -> int:
+        """The vehicle's clock now [ns] (> 0), as the ground station sees our time stamps: the last
+        sample's time plus the wall time since, at the observed rate; the wall clock before any sample."""
+        with self._lock:
+            last = self._last_state
+            rate = self._rate
+        if last is None:
+            return max(1, time.monotonic_ns())
+        return max(1, int(1e9 * (last.t + rate * max(0.0, time.monotonic() - last.rx_time))))
+
     @staticmethod
     def _vehicle_time(msg) -> float | None:
         t_us = getattr(msg, "time_usec", None)

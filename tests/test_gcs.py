@@ -260,3 +260,20 @@ def test_commands_and_who_may_talk(comp):
     raw.close()
     stranger.close()
     assert np.isfinite(comp.table["NMPC_Q_POS"])
+
+
+def test_timesync_is_answered_as_the_autopilot(comp):
+    """A ground station's TIMESYNC request gets our clock in tc1 and its ts1 back; an answer (tc1 != 0)
+    and a stranger's request get nothing."""
+    raw = Raw(comp.gcs.ep.address)
+    raw.send(raw.enc.timesync_encode(0, 123_456_789))
+    ans = raw.wait("TIMESYNC", pred=lambda m: m.ts1 == 123_456_789)
+    assert ans is not None and ans.tc1 > 0
+    raw.send(raw.enc.timesync_encode(5, 987_654_321))  # an answer, not a request
+    assert raw.wait("TIMESYNC", timeout=0.5, pred=lambda m: m.ts1 == 987_654_321) is None
+    stranger = Raw(comp.gcs.ep.address, system_id=42)
+    stranger.send(stranger.enc.timesync_encode(0, 555))
+    assert stranger.wait("TIMESYNC", timeout=0.5) is None
+    assert comp.gcs.counters.timesync == 1
+    raw.close()
+    stranger.close()
