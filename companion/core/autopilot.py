@@ -135,7 +135,7 @@ class Autopilot:
         """The commands acting on the vehicle in [t0, t1): (duration, tau) in order.
 
         The command sent at tick time t_j acts from t_j + d until the next one does; before the first
-        (or after a gap) nothing of ours acts: zero thrust.
+        one recorded (or the neutral of :meth:`resume`), zero thrust.
         """
         d = self.delay
         starts: list[tuple[float, np.ndarray]] = [(t0, np.zeros(4))]
