@@ -475,8 +475,11 @@ class Companion:
             self.ep.send(self.ep.encoder.heartbeat_encode(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID,
                                                           0, 0, mav.MAV_STATE_ACTIVE))
             if not self.cfg.lockstep:
-                self.ep.send(self.ep.encoder.timesync_encode(0, self.round_trip.request()))
-                self._delay_hint()
+                try:
+                    self.ep.send(self.ep.encoder.timesync_encode(0, self.round_trip.request()))
+                    self._delay_hint()
+                except Exception as exc:  # noqa: BLE001 - the heartbeat never stops
+                    self._note(f"timesync: {exc!r}")
             if self.gcs is not None:
                 try:
                     self.gcs.heartbeat()

@@ -73,11 +73,34 @@ def test_compensation_recovers_tracking_under_a_delay(model):
 
 
 def test_no_delay_is_the_paper_controller():
-    """input_delay_s = 0 plans from the measured state: the same run as before the option existed."""
+    """input_delay_s = 0 is the paper's tick, bit for bit: observer on x, references at t, solve from x,
+    observer told tau; rebuilt here from the core's parts and flown beside the Autopilot."""
+    from companion.core.estimation import InputDisturbanceObserver
+    from companion.core.mission import MissionRunner
+    from companion.core.nmpc import NNSQP
+
+    model = load_dt_model("nn2", PARAMS)
+    ctrl = load_controller("nn2", input_delay_s=0.0)
     mission = bench_mission(20.0, 30.0)
-    plain, log_a = simulate("nn2", "disturbed", mission)
-    zero, log_b = simulate("nn2", "disturbed", mission, controller={"input_delay_s": 0.0})
-    assert np.array_equal(np.array([r[2:10] for r in log_a.rows]), np.array([r[2:10] for r in log_b.rows]))
+    x0 = np.r_[mission.start_position, mission.start_yaw, 0, 0, 0, 0]
+    plants = [Plant(PARAMS, load_scenario("disturbed").make_disturbance(), (), x0=x0) for _ in range(2)]
+    ap = Autopilot(model, PARAMS, ctrl.nmpc, mission, ctrl.observer_gain, ctrl.observer_bound)
+    obs = InputDisturbanceObserver(model, ctrl.observer_gain, np.asarray(ctrl.observer_bound))
+    mpc, runner = NNSQP(model, PARAMS, ctrl.nmpc), MissionRunner(mission)
+    N, T = ctrl.nmpc.horizon, model.T
+    for k in range(120):  # the hold and well into the descent
+        t = k * T
+        out = ap.tick(t, plants[0].x.copy())
+        x = plants[1].x.copy()
+        runner.start(t, x) if k == 0 else runner.update(t, x)
+        d_hat = obs.update(x)
+        x_ref, accel, _ = runner.references(t, N, T, float(x[3]))
+        res = mpc.solve(x, x_ref, d_hat, runner.kind, ap.dynamics.inverse(x_ref, accel) - d_hat, obs.offset, None)
+        obs.applied(x, res.tau)
+        assert np.array_equal(out.tau, res.tau) and np.array_equal(out.planned_from, x), k
+        for plant, tau in zip(plants, (out.tau, res.tau)):
+            plant.step(tau, T)
+    assert runner.index == 0  # the comparison reached Phase 1
 
 
 @pytest.mark.parametrize("bad", [-0.1, math.nan, math.inf, 2.5])

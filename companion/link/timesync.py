@@ -12,12 +12,16 @@ was taken (whatever the split between the two ways). ``input_delay_s`` / NMPC_DE
 from __future__ import annotations
 
 import statistics
+import threading
 import time
 from collections import OrderedDict, deque
 
 
 class RoundTrip:
     """Requests sent and their answers matched by ts1; an answer to no request of ours is ignored.
+
+    Thread-safe: the companion requests from its heartbeat thread, takes answers on its reader thread
+    and reads the median on its control thread.
 
     Args:
         window: round trips kept for the median.
@@ -34,30 +38,33 @@ class RoundTrip:
         self.answered = 0
         self.unmatched = 0
         self.max_s = 0.0
+        self._lock = threading.Lock()
 
     def request(self, now_ns: int | None = None) -> int:
         """A new request's ts1 (our clock, ns; unique and > 0)."""
         now = time.monotonic_ns() if now_ns is None else int(now_ns)
-        ts1 = max(now, next(reversed(self._pending), 0) + 1, 1)
-        self._pending[ts1] = now
-        while len(self._pending) > self.max_pending:
-            self._pending.popitem(last=False)
-        self.sent += 1
+        with self._lock:
+            ts1 = max(now, next(reversed(self._pending), 0) + 1, 1)
+            self._pending[ts1] = now
+            while len(self._pending) > self.max_pending:
+                self._pending.popitem(last=False)
+            self.sent += 1
         return ts1
 
     def answer(self, tc1: int, ts1: int, now_ns: int | None = None) -> float | None:
         """Take a TIMESYNC; returns the round trip [s] when it answers a request of ours, else None."""
         if tc1 == 0:
             return None  # somebody's request, not an answer
-        sent = self._pending.pop(int(ts1), None)
         now = time.monotonic_ns() if now_ns is None else int(now_ns)
-        if sent is None or not 0 <= now - sent <= self.timeout_ns:
-            self.unmatched += 1  # not ours, answered twice, or too late
-            return None
-        rtt = (now - sent) * 1e-9
-        self._rtts.append(rtt)
-        self.answered += 1
-        self.max_s = max(self.max_s, rtt)
+        with self._lock:
+            sent = self._pending.pop(int(ts1), None)
+            if sent is None or not 0 <= now - sent <= self.timeout_ns:
+                self.unmatched += 1  # not ours, answered twice, or too late
+                return None
+            rtt = (now - sent) * 1e-9
+            self._rtts.append(rtt)
+            self.answered += 1
+            self.max_s = max(self.max_s, rtt)
         return rtt
 
     @property
@@ -67,8 +74,12 @@ class RoundTrip:
     @property
     def median_s(self) -> float | None:
         """The median of the recent round trips [s] (None before the first)."""
-        return statistics.median(self._rtts) if self._rtts else None
+        with self._lock:
+            rtts = list(self._rtts)
+        return statistics.median(rtts) if rtts else None
 
     def summary(self) -> dict[str, float | int | None]:
-        return {"median": self.median_s, "max": self.max_s if self.answered else None, "sent": self.sent,
-                "answered": self.answered, "unmatched": self.unmatched}
+        median = self.median_s
+        with self._lock:
+            return {"median": median, "max": self.max_s if self.answered else None, "sent": self.sent,
+                    "answered": self.answered, "unmatched": self.unmatched}
