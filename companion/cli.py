@@ -110,15 +110,23 @@ def _print_summary(s: dict) -> None:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from companion.sim import simulate, write_log
+    from companion.config import parse_overrides
+    from companion.sim import parse_fault, simulate, write_log
+    from sitl.mismatch import PlantSpec
 
     def progress(t: float, phase: str) -> None:
         if not args.json:
             print(f"\r  t = {t:6.0f} s  {phase:<12}", end="", file=sys.stderr, flush=True)
 
+    controller = parse_overrides(args.set)
+    if args.input_delay is not None:
+        controller["input_delay_s"] = args.input_delay
+    plant = PlantSpec.parse(args.plant) if args.plant else None
+    faults = tuple(parse_fault(text) for text in args.fault)
     summary, log = simulate(args.model, args.scenario, args.mission, horizon=args.horizon,
                             qp_backend=args.qp_backend, progress=progress, encoding=args.encoding, tlog=args.tlog,
-                            controller={"input_delay_s": args.input_delay}, actuation_delay_s=args.actuation_delay)
+                            controller=controller, actuation_delay_s=args.actuation_delay, plant=plant,
+                            seed=args.seed, faults=faults, max_time_s=args.max_time, phases=args.phases)
     if not args.json:
         print("\r" + " " * 40 + "\r", end="", file=sys.stderr)
     if args.log:
@@ -313,6 +321,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--input-delay", type=float, metavar="S",
                    help="the controller: compensate this delay from sample to command acting (overrides "
                         "controller.toml's input_delay_s) [s]")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a controller.toml [nmpc] key, e.g. --set horizon=20 (repeatable)")
+    p.add_argument("--plant", action="append", default=[], metavar="KEY=VALUE",
+                   help="the plant is not the model's vehicle: mass, damping, weight, buoyancy scale factors "
+                        "(one or four numbers) or vehicle=FILE, e.g. --plant mass=1.05 --plant weight=1.05 "
+                        "(repeatable; replaces the scenario's [plant])")
+    p.add_argument("--seed", type=int, help="the disturbance's seed instead of the scenario's")
+    p.add_argument("--max-time", type=float, default=3000.0, metavar="S",
+                   help="stop at this mission time [s] (default 3000); the run is then not completed")
+    p.add_argument("--phases", type=int, metavar="K", help="fly only the mission's first K phases")
+    p.add_argument("--fault", action="append", default=[], metavar="AXIS:KIND[:VALUE][@START]",
+                   help="add a thruster fault, e.g. Y:failed@300 or X:weakened:0.5@100 (repeatable)")
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("report", help="summary table and figures of a run from its .tlog")

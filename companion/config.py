@@ -107,6 +107,28 @@ def load_mission(name_or_path: str | Path = "paper") -> Mission:
 
 
 # ----- controller ------------------------------------------------------------------------------
+def parse_overrides(items: list[str] | tuple[str, ...], source: str = "--set") -> dict[str, Any]:
+    """``["horizon=20", "qp_backend=piqp", "velocity_margin=[0.02, 0.04, 0.02, 0.02]"]`` -> a dict.
+
+    Each value is read as a TOML value (numbers, lists, true/false, quoted strings); a bare word that is
+    not one is a string. Keys and values are checked by :func:`load_controller`.
+    """
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key, text = key.strip(), text.strip()
+        if not sep or not key or not text:
+            raise ConfigError(source, item, "expected KEY=VALUE, e.g. horizon=20")
+        if key in out:
+            raise ConfigError(source, key, "given twice")
+        try:
+            out[key] = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key] = text
+    return out
+
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     nmpc: NMPCSettings
@@ -115,7 +137,11 @@ class ControllerConfig:
 
 
 def load_controller(model: str, path: str | Path | None = None, **overrides: Any) -> ControllerConfig:
-    """Settings for ``model`` from ``controller.toml``: [nmpc] with the model's table on top."""
+    """Settings for ``model`` from ``controller.toml``: [nmpc] with the model's table on top.
+
+    ``overrides``: [nmpc] keys that replace both (None: not overridden), validated like the file's
+    (an unknown key or a value out of range is a :class:`ConfigError` naming it, source ``overrides``).
+    """
     path = Path(path) if path is not None else CONFIG_DIR / "controller.toml"
     root = Section(read_toml(path), str(path))
     base = root.section("nmpc")
@@ -124,9 +150,12 @@ def load_controller(model: str, path: str | Path | None = None, **overrides: Any
     if not models.has(key):
         raise ConfigError(str(path), f"models.{model}", f"no controller settings for model {model!r}")
     per = models.section(key)
+    given = Section({k: v for k, v in overrides.items() if v is not None}, "overrides", "nmpc")
 
     def pick(name: str, reader: str, *args: Any, **kw: Any) -> Any:
-        sec = per if per.has(name) else base
+        sec = given if given.has(name) else per if per.has(name) else base
+        if sec is given:  # the file's key is marked read, so it is not reported unknown
+            (per if per.has(name) else base).raw(name, None)
         return getattr(sec, reader)(name, *args, **kw)
 
     fields = dict(
@@ -148,7 +177,7 @@ def load_controller(model: str, path: str | Path | None = None, **overrides: Any
         formulation=pick("formulation", "string", "condensed", choices=("condensed", "sparse")),
         input_delay_s=pick("input_delay_s", "number", 0.0, nonnegative=True, maximum=MAX_INPUT_DELAY_S),
     )
-    fields.update({k: v for k, v in overrides.items() if v is not None})
+    given.done()
     try:
         check_backend(fields["qp_backend"])
     except ValueError as exc:

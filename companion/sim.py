@@ -7,6 +7,8 @@ scenario's disturbance and faults) over the tick with the command held.
 from __future__ import annotations
 
 import csv
+import dataclasses
+import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +22,8 @@ from companion.core.dtmodel import RK4DTModel
 from companion.core.dynamics import Dynamics
 from companion.core.mission import Mission, phase_kind
 from companion.models_io import load_model, resolve_model_path
+from sitl.faults import AXES, KINDS, ThrusterFault
+from sitl.mismatch import PlantSpec
 from sitl.plant import Plant
 from sitl.scenario import Scenario, load_scenario
 
@@ -76,6 +80,10 @@ def simulate(
     deadline_fraction: float | None = None,
     tlog=None,
     actuation_delay_s: float = 0.0,
+    plant: PlantSpec | None = None,
+    seed: int | None = None,
+    faults: tuple[ThrusterFault, ...] = (),
+    max_wall_s: float | None = None,
 ) -> tuple[dict[str, Any], SimLog]:
     """Run the mission; returns the summary (the ``--json`` object) and the per-tick log.
 
@@ -92,22 +100,40 @@ def simulate(
     ``actuation_delay_s``: each command acts on the plant this long after the sample it answers (a
     slow link; the previous command acts meanwhile). The controller compensates it only when its
     ``input_delay_s`` says so (``controller={"input_delay_s": ...}``).
+    ``plant``: the plant's vehicle relative to the model's (replaces the scenario's ``[plant]``).
+    ``seed``: the disturbance's seed instead of the scenario's. ``faults``: thruster faults added to the
+    scenario's. ``max_wall_s``: raise :class:`SimulationTimeout` once the run has taken this much wall time.
     """
     if not 0.0 <= actuation_delay_s <= 10.0:
         raise ValueError(f"actuation_delay_s must be in [0, 10] s, got {actuation_delay_s}")
+    if seed is not None and not (isinstance(seed, int) and 0 <= seed < 2**63):
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     from companion.link.thrust import round_trip
 
     params = load_vehicle()
     model = load_dt_model(model_name, params)
-    ctrl = load_controller(Path(model_name).stem, horizon=horizon, qp_backend=qp_backend, **(controller or {}))
+    overrides = dict(controller or {})
+    for key, value in (("horizon", horizon), ("qp_backend", qp_backend)):
+        if value is not None:
+            overrides[key] = value
+    ctrl = load_controller(Path(model_name).stem, **overrides)
     scen = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    if plant is not None:
+        scen = dataclasses.replace(scen, plant=plant)
+    if seed is not None:
+        scen = dataclasses.replace(scen, seed=seed)
+    if faults:
+        scen = dataclasses.replace(scen, faults=scen.faults + tuple(faults))
+    plant_params = scen.plant.apply(params)
     mis = mission if isinstance(mission, Mission) else load_mission(mission)
     if phases is not None:
+        if not 1 <= phases <= len(mis.phases):
+            raise ValueError(f"phases must be in 1..{len(mis.phases)} for mission {mis.name!r}, got {phases}")
         mis = Mission(mis.name, mis.phases[:phases], mis.start_position, mis.start_yaw, mis.hold_s)
     x0 = np.zeros(8)
     x0[:3] = mis.start_position
     x0[3] = mis.start_yaw
-    plant = Plant(params, scen.make_disturbance(), scen.faults, x0=x0)
+    sim_plant = Plant(plant_params, scen.make_disturbance(), scen.faults, x0=x0)
     mpc = solver(model, params, ctrl.nmpc) if solver is not None else None
     ap = Autopilot(model, params, ctrl.nmpc, mis, ctrl.observer_gain, ctrl.observer_bound, mpc=mpc)
     failed_now: set[int] = set()
@@ -116,12 +142,15 @@ def simulate(
     k = 0
     completed = False
     recorder, own_writer = _tlog_recorder(tlog)
+    wall_end = None if max_wall_s is None else time.perf_counter() + max_wall_s
     acting = np.zeros(4)
     in_flight: deque[tuple[float, np.ndarray]] = deque()  # (time it starts to act, command)
     try:
         while True:
             t = k * T
-            x = plant.x.copy()
+            x = sim_plant.x.copy()
+            if wall_end is not None and time.perf_counter() > wall_end:
+                raise SimulationTimeout(f"the run took more than {max_wall_s:g} s of wall time (at t = {t:g} s)")
             # The controller learns of failed thrusters as the vehicle reports them (at the tick).
             failed = {f.axis for f in scen.faults if f.kind == "failed" and f.active(t)}
             if failed != failed_now:
@@ -146,10 +175,10 @@ def simulate(
                     while in_flight and in_flight[0][0] <= s + 1e-9:
                         acting = in_flight.popleft()[1]
                     upto = min(end, in_flight[0][0]) if in_flight else end
-                    step = plant.step(acting, upto - s)
+                    step = sim_plant.step(acting, upto - s)
                     s = upto
             else:
-                step = plant.step(cmd, T)
+                step = sim_plant.step(cmd, T)
             res = out.result
             rows.append(
                 [t, out.phase, *x, *step.tau_applied, *step.disturbance, *out.reference[:4], *out.d_hat,
@@ -169,7 +198,42 @@ def simulate(
     summary["horizon"] = ctrl.nmpc.horizon
     summary["T"] = T
     summary["encoding"] = encoding
+    summary["seed"] = scen.seed if scen.disturbance_kind != "none" else None
+    summary["plant"] = scen.plant.as_dict()
+    summary["faults"] = [fault_text(f) for f in scen.faults]
     return summary, log
+
+
+class SimulationTimeout(RuntimeError):
+    """A run of :func:`simulate` went past its ``max_wall_s``."""
+
+
+def fault_text(fault: ThrusterFault) -> str:
+    """``Y:failed@300`` (the ``--fault`` form): axis, kind, start and, for stuck / weakened, the value."""
+    axis = next(k for k, v in AXES.items() if v == fault.axis)
+    value = f":{fault.value:g}" if fault.kind != "failed" else ""
+    return f"{axis}:{fault.kind}{value}@{fault.start_s:g}"
+
+
+def parse_fault(text: str) -> ThrusterFault:
+    """``AXIS:KIND[:VALUE][@START]``: ``Y:failed@300``, ``X:weakened:0.5``, ``N:stuck:2@100``."""
+    body, _, start = text.partition("@")
+    parts = body.split(":")
+    hint = "expected AXIS:KIND[:VALUE][@START], e.g. Y:failed@300 or X:weakened:0.5"
+    if len(parts) not in (2, 3) or parts[0].upper() not in AXES or parts[1] not in KINDS:
+        raise ValueError(f"fault {text!r}: {hint} (axes {', '.join(AXES)}, kinds {', '.join(KINDS)})")
+    try:
+        value = float(parts[2]) if len(parts) == 3 else 0.0
+        start_s = float(start) if start else 0.0
+    except ValueError:
+        raise ValueError(f"fault {text!r}: {hint}") from None
+    if parts[1] == "failed" and len(parts) == 3:
+        raise ValueError(f"fault {text!r}: a failed thruster takes no value")
+    if parts[1] != "failed" and len(parts) != 3:
+        raise ValueError(f"fault {text!r}: a {parts[1]} thruster needs a value")
+    if not (np.isfinite(value) and np.isfinite(start_s) and start_s >= 0):
+        raise ValueError(f"fault {text!r}: the value must be finite and the start >= 0")
+    return ThrusterFault(AXES[parts[0].upper()], parts[1], start_s, value)
 
 
 def _tlog_recorder(tlog):

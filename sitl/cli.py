@@ -9,6 +9,7 @@ SIGINT and SIGTERM stop it cleanly (the log is flushed and closed).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import signal
 import sys
@@ -21,12 +22,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from companion.config import load_mission, load_vehicle
     from companion.core.schema import ConfigError
     from companion.link.mavlink import parse_address, resolve_signing_key
+    from sitl.mismatch import PlantSpec
     from sitl.scenario import load_scenario
     from sitl.vehicle import SitlOptions, SitlVehicle
 
     try:
         params = load_vehicle(args.vehicle)
         scenario = load_scenario(args.scenario)
+        if args.plant:
+            scenario = dataclasses.replace(scenario, plant=PlantSpec.parse(args.plant))
         initial = np.zeros(8)
         if args.mission:
             mission = load_mission(args.mission)
@@ -105,6 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="serve a simulated vehicle")
     run.add_argument("--scenario", default="nominal", help="config/scenarios name or file (default nominal)")
     run.add_argument("--vehicle", default=None, help="vehicle.toml (default config/vehicle.toml)")
+    run.add_argument("--plant", action="append", default=[], metavar="KEY=VALUE",
+                     help="the hull differs from --vehicle: mass, damping, weight, buoyancy scale factors (one "
+                          "or four numbers) or vehicle=FILE (repeatable; replaces the scenario's [plant])")
     run.add_argument("--bind", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     run.add_argument("--port", type=int, default=14560, help="UDP port (default 14560; 0 picks a free one)")
     run.add_argument("--out", action="append", default=[], metavar="HOST:PORT",

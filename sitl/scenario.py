@@ -9,6 +9,7 @@ from companion.config import read_toml, resolve_named
 from companion.core.schema import Section
 from sitl.disturbance import Disturbance, PaperDisturbance
 from sitl.faults import AXES, KINDS, ThrusterFault
+from sitl.mismatch import PlantSpec, resolve_vehicle_path
 
 
 @dataclass(frozen=True)
@@ -19,6 +20,8 @@ class Scenario:
     noise_hold_s: float
     disturbance_scale: float
     faults: tuple[ThrusterFault, ...]
+    #: The plant's vehicle relative to the model's (``[plant]``; default: the model's vehicle).
+    plant: PlantSpec = PlantSpec()
 
     def make_disturbance(self) -> Disturbance:
         """A fresh disturbance (own generator, same seed: the same d(t) every time)."""
@@ -49,5 +52,8 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         faults.append(ThrusterFault(AXES[axis], fkind, f.number("start_s", 0.0, nonnegative=True),
                                     f.number("value", 0.0)))
         f.done()
+    plant = PlantSpec()
+    if root.has("plant"):
+        plant = resolve_vehicle_path(PlantSpec.from_mapping(root.raw("plant"), str(path)), path)
     root.done()
-    return Scenario(name, kind, seed, hold, scale, tuple(faults))
+    return Scenario(name, kind, seed, hold, scale, tuple(faults), plant)

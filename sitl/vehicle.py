@@ -149,7 +149,8 @@ class SitlVehicle:
         self.opt = options
         self.full_scale = params.full_scale_array
         x0 = np.zeros(8) if options.initial is None else np.asarray(options.initial, dtype=float)
-        self.plant = Plant(params, scenario.make_disturbance(), scenario.faults, x0=x0)
+        # The hull may differ from the vehicle file (the scenario's [plant]); the thrusters do not.
+        self.plant = Plant(scenario.plant.apply(params), scenario.make_disturbance(), scenario.faults, x0=x0)
         self.outage_until_us = -1
         self._outage_from_now: float | None = None
         self.t_us = 0
