@@ -11,8 +11,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	# The CPU build of torch from this machine's disk first, so the range in pyproject.toml is met.
 	$(PY) -m pip install -q torch==2.13.0
-	# bench: CasADi (the benchmark's peer) and py-spy; the companion itself needs neither.
-	$(PY) -m pip install -q -e '.[train,dev,bench]'
+	# bench: CasADi (the benchmark's peer) and py-spy; campaign: Ray. The companion itself needs none.
+	$(PY) -m pip install -q -e '.[train,dev,bench,campaign]'
 	# MAVProxy for the ground-station tests, without the GUI stack it pulls in (vtk, opencv: ~1 GB)
 	# that its console mode never imports; its runtime needs (pyserial, defusedxml) are in [dev].
 	$(PY) -m pip install -q --no-deps 'MAVProxy==1.8.75'

@@ -265,6 +265,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0 if summary["completed"] else 1
 
 
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    """Missions x scenarios x seeds x plants x faults x settings, each run a Ray task; resumable; a report."""
+    from companion.campaign.cli import main as campaign_main
+
+    return campaign_main(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="companion", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -409,6 +416,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/demo", help="folder for logs and figures")
     p.add_argument("--json", action="store_true", help="print the same JSON as simulate --json")
     p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("campaign", help="many closed-loop runs (a spec's factors) on Ray, resumable, with a report",
+                       description="companion campaign SPEC.toml [--out DIR] [--address ADDR] [--workers N] "
+                                   "[--resume] [--json]; companion campaign report DIR; see docs/campaigns.md")
+    from companion.campaign.cli import add_arguments as add_campaign_arguments
+
+    add_campaign_arguments(p)
+    p.set_defaults(func=_cmd_campaign)
     return parser
 
 

@@ -18,6 +18,15 @@ Modules (only ``runner`` imports Ray, and only when a campaign is run):
 - :mod:`~companion.campaign.bench`: speed-up, overhead, memory and kill/resume measurements (JSON).
 """
 
-from companion.campaign.spec import CampaignError, CampaignSpec, Run, load_spec
+from typing import Any
 
 __all__ = ["CampaignError", "CampaignSpec", "Run", "load_spec"]
+
+
+def __getattr__(name: str) -> Any:
+    # Lazily: `companion --help` builds the campaign parser without importing the numeric core.
+    if name in __all__:
+        from companion.campaign import spec
+
+        return getattr(spec, name)
+    raise AttributeError(name)
