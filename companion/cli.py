@@ -12,7 +12,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from companion.training.pipeline import train
 
     overrides = {}
-    for key in ("train_samples", "test_samples", "lm_iterations", "adam_steps", "hidden", "restarts"):
+    for key in ("train_samples", "test_samples", "lm_iterations", "adam_steps", "hidden", "restarts", "form"):
         value = getattr(args, key)
         if value is not None:
             overrides[key] = value
@@ -286,6 +286,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--adam-steps", type=int)
     p.add_argument("--hidden", type=int)
     p.add_argument("--restarts", type=int)
+    p.add_argument("--form", choices=["heading-invariant", "paper"],
+                   help="the network's form (default: the training config's; heading-invariant unless it says)")
     p.add_argument("--time-limit", type=float, help="wall-clock budget for the fit [s]")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bars")

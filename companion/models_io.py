@@ -1,8 +1,10 @@
 """Model files: a small versioned JSON file per trained DT model (``config/models/*.json``).
 
-The file carries the weights of eq. (12), the sampling period, the ranges the network was trained on,
-its held-out error, the seeds and the library versions. A checksum over the weights detects corruption;
-any missing field, wrong shape, non-finite number or unknown format version is a :class:`ModelFileError`.
+The file carries its form (``heading-invariant``, the default, or ``paper``: eq. (12) as stated), the
+weights of that form, the sampling period, the ranges the network was trained on, its held-out error,
+the seeds and the library versions. A checksum over the weights detects corruption; any missing field,
+wrong shape, non-finite number, unknown form or unknown format version is a :class:`ModelFileError`.
+Version 1 files (before the form existed) are the paper's form and load as such.
 """
 
 from __future__ import annotations
@@ -18,11 +20,23 @@ from typing import Any
 
 import numpy as np
 
-from companion.core.dtmodel import NeuralDTModel
+from companion.core.dtmodel import FORMS, InvariantNeuralDTModel, NeuralDTModel
 
 FORMAT = "auv-companion/neural-dt-model"
-VERSION = 1
-WEIGHT_KEYS = ("A_bar", "W_chi", "W_u", "b", "W_o", "c")
+VERSION = 2
+#: Versions this build reads: 1 (the paper's form only, no ``form`` field) and 2.
+READS = (1, 2)
+WEIGHT_KEYS = ("A_bar", "W_chi", "W_u", "b", "W_o", "c")  # the paper's form
+FORM_WEIGHTS = {"paper": WEIGHT_KEYS, "heading-invariant": InvariantNeuralDTModel.WEIGHTS}
+FORM_CLASS = {"paper": NeuralDTModel, "heading-invariant": InvariantNeuralDTModel}
+STRUCTURE = {
+    "paper": "x(k+1) = A_bar x(k) + W_o tanh(W_chi chi + W_u u + b) + c, chi = (psi, u, v, w, r) with psi "
+             "wrapped to [-pi, pi), u = tau + d",
+    "heading-invariant": "g = A_nu nu + W_o tanh(W_nu nu + W_u u + b) + c, nu = (u, v, w, r), u = tau + d, g = "
+                         "(body-frame dx, dy, dz, dpsi, u+, v+, w+, r+); x(k+1) = (p + R(psi) g[0:3], psi + g[3], "
+                         "g[4:8])",
+}
+NeuralModel = NeuralDTModel | InvariantNeuralDTModel
 MODELS_DIR = Path(__file__).resolve().parent.parent / "config" / "models"
 
 
@@ -38,34 +52,35 @@ class ModelFileError(ValueError):
 class ModelFile:
     """A loaded model with its metadata (everything but the weights, as stored)."""
 
-    model: NeuralDTModel
+    model: NeuralModel
     name: str
     meta: dict[str, Any]
     path: Path | None = None
 
 
-def _checksum(weights: dict[str, Any]) -> str:
-    canonical = json.dumps({k: weights[k] for k in WEIGHT_KEYS}, sort_keys=True, separators=(",", ":"))
+def _checksum(weights: dict[str, Any], keys: tuple[str, ...] = WEIGHT_KEYS) -> str:
+    canonical = json.dumps({k: weights[k] for k in keys}, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(canonical.encode()).hexdigest()
 
 
-def model_to_dict(model: NeuralDTModel, name: str, meta: dict[str, Any]) -> dict[str, Any]:
-    weights = {k: np.asarray(getattr(model, k)).tolist() for k in WEIGHT_KEYS}
+def model_to_dict(model: NeuralModel, name: str, meta: dict[str, Any]) -> dict[str, Any]:
+    keys = FORM_WEIGHTS[model.form]
+    weights = {k: np.asarray(getattr(model, k)).tolist() for k in keys}
     return {
         "format": FORMAT,
         "version": VERSION,
+        "form": model.form,
         "name": name,
         "T": model.T,
         "hidden": model.hidden,
-        "structure": "x(k+1) = A_bar x(k) + W_o tanh(W_chi chi + W_u u + b) + c, "
-        "chi = (psi, u, v, w, r) with psi wrapped to [-pi, pi), u = tau + d",
+        "structure": STRUCTURE[model.form],
         "meta": meta,
         "weights": weights,
-        "sha256": _checksum(weights),
+        "sha256": _checksum(weights, keys),
     }
 
 
-def save_model(path: str | Path, model: NeuralDTModel, name: str, meta: dict[str, Any]) -> None:
+def save_model(path: str | Path, model: NeuralModel, name: str, meta: dict[str, Any]) -> None:
     """Write atomically (temporary file, then rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -101,16 +116,23 @@ def model_from_dict(data: Any, path: str | Path = "<model>") -> ModelFile:
         raise ModelFileError(path, "not a model file (top level is not an object)")
     if data.get("format") != FORMAT:
         raise ModelFileError(path, f"not a model file of this project (format {data.get('format')!r})")
-    if data.get("version") != VERSION:
-        raise ModelFileError(path, f"incompatible model file version {data.get('version')!r}; "
-                                   f"this build reads {VERSION}")
+    version = data.get("version")
+    if isinstance(version, bool) or version not in READS:
+        raise ModelFileError(path, f"incompatible model file version {version!r}; "
+                                   f"this build reads {', '.join(map(str, READS))}")
+    form = data.get("form", "paper") if version == 1 else data.get("form")
+    if version == 1 and "form" in data and data["form"] != "paper":
+        raise ModelFileError(path, f"a version 1 model file is of the paper's form, not {data['form']!r}")
+    if form not in FORMS:
+        raise ModelFileError(path, f"unknown model form {form!r}; this build reads {', '.join(FORMS)}")
     for key in ("name", "T", "hidden", "weights", "sha256", "meta"):
         if key not in data:
             raise ModelFileError(path, f"missing field {key!r}")
     weights = data["weights"]
-    if not isinstance(weights, dict) or any(k not in weights for k in WEIGHT_KEYS):
-        raise ModelFileError(path, f"weights must hold {', '.join(WEIGHT_KEYS)}")
-    if _checksum(weights) != data["sha256"]:
+    keys = FORM_WEIGHTS[form]
+    if not isinstance(weights, dict) or any(k not in weights for k in keys):
+        raise ModelFileError(path, f"the weights of a {form} model must hold {', '.join(keys)}")
+    if _checksum(weights, keys) != data["sha256"]:
         raise ModelFileError(path, "checksum mismatch: the weights are corrupt or were edited")
     T = data["T"]
     if isinstance(T, bool) or not isinstance(T, (int, float)) or not 0 < T < math.inf:
@@ -121,11 +143,11 @@ def model_from_dict(data: Any, path: str | Path = "<model>") -> ModelFile:
     if not isinstance(data["name"], str) or not isinstance(data["meta"], dict):
         raise ModelFileError(path, "name must be a string and meta an object")
     try:
-        arrays = {k: np.asarray(weights[k], dtype=float) for k in WEIGHT_KEYS}
+        arrays = {k: np.asarray(weights[k], dtype=float) for k in keys}
         for k, arr in arrays.items():  # b and c are vectors, the others matrices ("b": true is 0-D)
             if arr.ndim != (1 if k in ("b", "c") else 2):
                 raise ValueError(f"{k} has shape {arr.shape}: expected a {'vector' if k in ('b', 'c') else 'matrix'}")
-        model = NeuralDTModel(T=float(T), **arrays)
+        model = FORM_CLASS[form](T=float(T), **arrays)
     except (TypeError, ValueError, OverflowError) as exc:
         raise ModelFileError(path, f"bad weights: {exc}") from exc
     if model.hidden != data["hidden"]:

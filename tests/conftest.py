@@ -40,3 +40,21 @@ def random_network(rng: np.random.Generator, eta: int = 12, T: float = 0.5) -> N
         W_o=rng.normal(size=(8, eta)) / 5.0,
         c=rng.normal(size=8) / 10.0,
     )
+
+
+def random_invariant_network(rng: np.random.Generator, eta: int = 12, T: float = 0.5):
+    from companion.core.dtmodel import InvariantNeuralDTModel
+
+    a_nu = np.zeros((8, 4))
+    a_nu[0:3, 0:3] = T * np.eye(3)
+    a_nu[3, 3] = T
+    a_nu[4:8, :] = 0.8 * np.eye(4)
+    return InvariantNeuralDTModel(
+        T=T,
+        A_nu=a_nu,
+        W_nu=rng.normal(size=(eta, 4)),
+        W_u=rng.normal(size=(eta, 4)) / 100.0,
+        b=rng.normal(size=eta),
+        W_o=rng.normal(size=(8, eta)) / 5.0,
+        c=rng.normal(size=8) / 10.0,
+    )

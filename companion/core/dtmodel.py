@@ -1,17 +1,20 @@
 """Discrete-time models x(k+1) = phi(x(k), u(k)) with the linearisation of eq. (13).
 
-Two kinds share one interface (:class:`DTModel`):
+Three kinds share one interface (:class:`DTModel`):
 
-* :class:`NeuralDTModel`: the single-hidden-layer tanh network of eq. (11)/(12),
-  ``x+ = A_bar x + W_o tanh(W_chi chi + W_u u + b) + c`` with chi = (psi, u, v, w, r).
+* :class:`InvariantNeuralDTModel` (form ``heading-invariant``, the default): eq. (3) depends on psi only
+  through the rotation of (u, v) into (x', y'), so over one period x(k+1) = (p + R(psi) g_p, psi + g_psi,
+  g_nu) exactly, for a function g(nu, u) of the body-frame velocities nu = (u, v, w, r) and the input
+  alone. One hidden tanh layer (eq. 11) learns g; the rotation is applied analytically, with its exact
+  Jacobian in eq. (13). Nothing is wrapped: psi stays on its branch, and a prediction through +-pi is
+  as good as one through 0.
+* :class:`NeuralDTModel` (form ``paper``): the network of eq. (11)/(12) as the paper states it,
+  ``x+ = A_bar x + W_o tanh(W_chi chi + W_u u + b) + c`` with chi = (psi, u, v, w, r). Its psi input is
+  wrapped to [-pi, pi), the range it was trained on, so a prediction that crosses the wrap jumps by
+  the network's error there: kept to reproduce Table 2.
 * :class:`RK4DTModel`: classical RK4 on the continuous model, the baseline of Table 2.
 
 ``u`` is always the combined input tau + d [N, N, N, N m].
-
-Yaw continuity: A_bar carries psi forward (A_bar[3, 3] = 1, so the network models the yaw
-increment, not psi itself), and the network's psi *input* is wrapped to [-pi, pi), the range it was
-trained on. The prediction therefore stays on the branch of x(k)'s psi across any number of turns,
-and since wrapping is locally the identity the Jacobians are unaffected.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ import numpy as np
 from companion.core.dynamics import Dynamics
 from companion.core.integrators import rk4_step, substeps
 
-NX, NU, NCHI = 8, 4, 5
+NX, NU, NCHI, NNU = 8, 4, 5, 4
 _PI, _TWO_PI = math.pi, 2.0 * math.pi
 
 
@@ -47,9 +50,13 @@ class DTModel(Protocol):
         """x(k+1) (8,) and d x(k+1) / d u (8, 4) at one point (what the disturbance observer needs)."""
 
 
+#: The forms of a neural model file (models_io): the paper's eq. (12), or the heading-invariant one.
+FORMS = ("heading-invariant", "paper")
+
+
 @dataclass(frozen=True)
 class NeuralDTModel:
-    """Runtime (numpy) evaluation of the network of eq. (12).
+    """Runtime (numpy) evaluation of the network of eq. (12) (form ``paper``).
 
     Attributes:
         T: sampling period [s].
@@ -107,6 +114,8 @@ class NeuralDTModel:
         for name, arr in (("_K", k), ("_K_u", k_u)):
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
+
+    form = "paper"
 
     @property
     def hidden(self) -> int:
@@ -239,6 +248,206 @@ class NeuralRollout:
             tanh(h, out=h)
             dot(w_out, vs[k], out=xs[k + 1])
         return self.X
+
+
+@dataclass(frozen=True)
+class InvariantNeuralDTModel:
+    """The heading-invariant network (form ``heading-invariant``).
+
+    g = A_nu nu + W_o tanh(W_nu nu + W_u u + b) + c, with nu = (u, v, w, r) and g = (dx_b, dy_b, dz, dpsi,
+    u+, v+, w+, r+): the position increment over T in the body frame of x(k) (dx_b, dy_b horizontal;
+    dz down), the heading increment and the next velocities. Then
+
+        x(k+1) = (x + cos(psi) dx_b - sin(psi) dy_b,  y + sin(psi) dx_b + cos(psi) dy_b,  z + dz,
+                  psi + dpsi,  u+, v+, w+, r+).
+
+    Exact for eq. (3): the horizontal increment is the integral of R(psi(t)) (u, v), and psi(t) = psi(k)
+    + (a function of nu and u), so it is R(psi(k)) times a function of nu and u alone.
+
+    Attributes:
+        T: sampling period [s].
+        A_nu: linear part (8, 4) on nu (the structure the network's residual is taken from).
+        W_nu: hidden weights on nu (eta, 4). W_u: on the combined input (eta, 4). b: bias (eta,).
+        W_o: output weights (8, eta). c: output bias (8,).
+    """
+
+    T: float
+    A_nu: np.ndarray
+    W_nu: np.ndarray
+    W_u: np.ndarray
+    b: np.ndarray
+    W_o: np.ndarray
+    c: np.ndarray
+    _W_in: np.ndarray = field(init=False, repr=False, compare=False)
+    _K_u: np.ndarray = field(init=False, repr=False, compare=False)
+
+    form = "heading-invariant"
+    WEIGHTS = ("A_nu", "W_nu", "W_u", "b", "W_o", "c")
+
+    def __post_init__(self) -> None:
+        eta = np.shape(self.b)[0]
+        shapes = {"A_nu": (NX, NNU), "W_nu": (eta, NNU), "W_u": (eta, NU), "W_o": (NX, eta), "c": (NX,)}
+        for name in self.WEIGHTS:
+            arr = np.ascontiguousarray(getattr(self, name), dtype=float)
+            if name in shapes and arr.shape != shapes[name]:
+                raise ValueError(f"{name} has shape {arr.shape}, expected {shapes[name]}")
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"{name} contains non-finite values")
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+        w_in = np.hstack([self.W_nu, self.W_u])
+        w_in.setflags(write=False)
+        object.__setattr__(self, "_W_in", w_in)
+        k_u = np.ascontiguousarray((self.W_o.T[:, :, None] * self.W_u[:, None, :]).reshape(eta, NX * NU))
+        k_u.setflags(write=False)
+        object.__setattr__(self, "_K_u", k_u)
+
+    @property
+    def hidden(self) -> int:
+        return int(self.b.shape[0])
+
+    def body(self, nu: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(g (..., 8), tanh activations (..., eta)) for body velocities nu (..., 4) and inputs u (..., 4)."""
+        phi = np.tanh(np.concatenate([nu, u], axis=-1) @ self._W_in.T + self.b)
+        return nu @ self.A_nu.T + phi @ self.W_o.T + self.c, phi
+
+    @staticmethod
+    def _compose(x: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """x(k+1) from x(k) (..., 8) and the body-frame outputs g (..., 8)."""
+        c, s = np.cos(x[..., 3]), np.sin(x[..., 3])
+        out = np.empty(np.broadcast_shapes(x.shape, g.shape))
+        out[..., 0] = x[..., 0] + c * g[..., 0] - s * g[..., 1]
+        out[..., 1] = x[..., 1] + s * g[..., 0] + c * g[..., 1]
+        out[..., 2] = x[..., 2] + g[..., 2]
+        out[..., 3] = x[..., 3] + g[..., 3]
+        out[..., 4:8] = g[..., 4:8]
+        return out
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        g, _ = self.body(x[..., 4:8], np.asarray(u, dtype=float))
+        return self._compose(x, g)
+
+    def rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+        U = np.asarray(U, dtype=float)
+        ws = InvariantRollout(self, U.shape[0])
+        return ws.run(np.asarray(x0, dtype=float), U @ self.W_u.T + self.b).copy()
+
+    def rollout_workspace(self, horizon: int) -> InvariantRollout:
+        """A reusable buffer for rollouts of ``horizon`` steps that keeps what the Jacobians need."""
+        return InvariantRollout(self, horizon)
+
+    def jacobian_basis(self, w_u: np.ndarray | None = None) -> np.ndarray:
+        """K (eta, 8 (4 + k)) such that d g / d [nu, u] = A_nu-part + (1 - phi^2) @ K, one row per step.
+
+        ``w_u``: input columns to use instead of W_u (eta, k): a selection or scaling of the inputs.
+        """
+        w_u = self.W_u if w_u is None else w_u
+        w = np.hstack([self.W_nu, w_u])  # (eta, 4 + k)
+        return np.ascontiguousarray((self.W_o.T[:, :, None] * w[:, None, :]).reshape(self.hidden, -1))
+
+    def jacobians(self, psi: np.ndarray, g: np.ndarray, phi: np.ndarray,
+                  basis: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """A (N, 8, 8) and B (N, 8, k) of eq. (13) along a rollout: headings psi (N,) of x(k), body
+        outputs g (N, 8) and activations phi (N, eta) of each step. ``basis``: :meth:`jacobian_basis`.
+
+        d x+ / d psi = dR/dpsi g_p (the rotation's exact derivative); d x+ / d nu and d x+ / du are the
+        network's Jacobian with the horizontal rows rotated by R(psi).
+        """
+        K = self.jacobian_basis() if basis is None else basis
+        n = phi.shape[0]
+        J = ((1.0 - phi * phi) @ K).reshape(n, NX, -1)
+        J[:, :, :NNU] += self.A_nu
+        c, s = np.cos(psi)[:, None], np.sin(psi)[:, None]
+        A = np.zeros((n, NX, NX))
+        A[:, 0, 0] = A[:, 1, 1] = A[:, 2, 2] = A[:, 3, 3] = 1.0
+        A[:, 0, 3] = -s[:, 0] * g[:, 0] - c[:, 0] * g[:, 1]
+        A[:, 1, 3] = c[:, 0] * g[:, 0] - s[:, 0] * g[:, 1]
+        j0, j1 = J[:, 0, :], J[:, 1, :]
+        rot0, rot1 = c * j0 - s * j1, s * j0 + c * j1
+        A[:, 0, 4:8], A[:, 1, 4:8] = rot0[:, :NNU], rot1[:, :NNU]
+        A[:, 2:8, 4:8] = J[:, 2:8, :NNU]
+        B = np.empty((n, NX, J.shape[2] - NNU))
+        B[:, 0], B[:, 1] = rot0[:, NNU:], rot1[:, NNU:]
+        B[:, 2:] = J[:, 2:, NNU:]
+        return A, B
+
+    def step_and_input_jacobian(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """x(k+1) and B = d x(k+1) / d u at one point (the observer needs only these)."""
+        x = np.asarray(x, dtype=float)
+        g, phi = self.body(x[4:8], np.asarray(u, dtype=float))
+        Jb = ((1.0 - phi * phi) @ self._K_u).reshape(NX, NU)
+        c, s = math.cos(x[3]), math.sin(x[3])
+        B = Jb.copy()
+        B[0], B[1] = c * Jb[0] - s * Jb[1], s * Jb[0] + c * Jb[1]
+        return self._compose(x, g), B
+
+    def linearize(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        X = np.asarray(X, dtype=float)
+        U = np.asarray(U, dtype=float)
+        g, phi = self.body(X[:, 4:8], U)
+        A, B = self.jacobians(X[:, 3], g, phi)
+        h = self._compose(X, g) - np.einsum("nij,nj->ni", A, X) - np.einsum("nij,nj->ni", B, U)
+        return A, B, h
+
+
+class InvariantRollout:
+    """Rollouts of one horizon of an :class:`InvariantNeuralDTModel` into one buffer.
+
+    Only the velocities recur through the network, so the loop is three numpy calls a step on rows
+    [nu(k), zu(k), tanh(z(k)), 1] (written in place); the body-frame increments, headings and positions
+    follow for the whole horizon at once (a product, a cumulative sum, one rotation). After :meth:`run`:
+    :attr:`X` the states (N+1, 8), :attr:`g` the body outputs (N, 8), :attr:`phi` the activations
+    (N, eta): what :meth:`InvariantNeuralDTModel.jacobians` needs. Views, overwritten by the next run.
+    """
+
+    def __init__(self, model: InvariantNeuralDTModel, horizon: int) -> None:
+        eta = model.hidden
+        self.model = model
+        self.horizon = horizon
+        zu0, phi0 = NNU, NNU + eta
+        self._V = np.zeros((horizon + 1, NNU + 2 * eta + 1))
+        self._V[:, -1] = 1.0
+        self.ZU = self._V[:horizon, zu0:phi0]
+        self.phi = self._V[:horizon, phi0:phi0 + eta]
+        self.X = np.zeros((horizon + 1, NX))
+        self.g = np.zeros((horizon, NX))
+        self._w_z = np.ascontiguousarray(np.hstack([model.W_nu, np.eye(eta)]))
+        out = np.hstack([model.A_nu, np.zeros((NX, eta)), model.W_o, model.c[:, None]])  # on a whole row
+        self._w_vel = np.ascontiguousarray(out[4:8])
+        self._w_rest_t = np.ascontiguousarray(out[0:4].T)
+        self._zn = [self._V[k, :phi0] for k in range(horizon + 1)]
+        self._nu = [self._V[k, :NNU] for k in range(horizon + 1)]
+        self._h = [self._V[k, phi0:phi0 + eta] for k in range(horizon)]
+        self._v = [self._V[k] for k in range(horizon)]
+
+    def run(self, x0: np.ndarray, zu: np.ndarray) -> np.ndarray:
+        """States from x0 (8,) given the input part of the hidden layer zu (N, eta): W_u u(k) + b."""
+        w_z, w_vel = self._w_z, self._w_vel
+        zn, nus, hs, vs = self._zn, self._nu, self._h, self._v
+        dot, tanh = np.dot, np.tanh
+        N = self.horizon
+        self.ZU[:] = zu
+        nus[0][:] = x0[4:8]
+        for k in range(N):
+            h = hs[k]
+            dot(w_z, zn[k], out=h)
+            tanh(h, out=h)
+            dot(w_vel, vs[k], out=nus[k + 1])
+        V, X, g = self._V, self.X, self.g
+        g[:, 0:4] = V[:N] @ self._w_rest_t
+        g[:, 4:8] = V[1:, :NNU]
+        X[0] = x0
+        X[1:, 4:8] = g[:, 4:8]
+        np.cumsum(g[:, 3], out=X[1:, 3])
+        X[1:, 3] += x0[3]
+        psi = X[:N, 3]
+        c, s = np.cos(psi), np.sin(psi)
+        np.cumsum(c * g[:, 0] - s * g[:, 1], out=X[1:, 0])
+        np.cumsum(s * g[:, 0] + c * g[:, 1], out=X[1:, 1])
+        np.cumsum(g[:, 2], out=X[1:, 2])
+        X[1:, 0:3] += x0[0:3]
+        return X
 
 
 class RK4DTModel:

@@ -29,7 +29,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from companion.core.dtmodel import NX, DTModel, NeuralDTModel
+from companion.core.dtmodel import NX, DTModel, InvariantNeuralDTModel, NeuralDTModel
 from companion.core.qp import FEASIBILITY_TOL, STRUCTURED, QPError, QPProblem, check_backend, scale_variables, solve
 from companion.core.vehicle import VehicleParams
 
@@ -405,6 +405,15 @@ class _NeuralPredictor:
         return self.model.jacobians(self.slots[slot].phi, self._basis)
 
 
+class _InvariantPredictor(_NeuralPredictor):
+    """The same for an :class:`InvariantNeuralDTModel`: its rollouts keep the headings and body-frame
+    outputs as well, and the Jacobians rotate the network's (no wrap anywhere)."""
+
+    def linearize(self, slot: int, X: np.ndarray, Ua: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ro = self.slots[slot]
+        return self.model.jacobians(ro.X[:-1, 3], ro.g, ro.phi, self._basis)
+
+
 class _GenericPredictor:
     """The same for any :class:`DTModel` (the RK4 baseline): its own rollout and linearisation."""
 
@@ -441,7 +450,8 @@ class _Workspace:
         self.v_max_flat = np.tile(v_max, N)
         self.q_flat = np.tile(q, N)
         self.steps = np.arange(N + 1, dtype=float)[:, None]
-        predictor = _NeuralPredictor if isinstance(model, NeuralDTModel) else _GenericPredictor
+        predictor = (_InvariantPredictor if isinstance(model, InvariantNeuralDTModel) else
+                     _NeuralPredictor if isinstance(model, NeuralDTModel) else _GenericPredictor)
         self.pred = predictor(model, N, act, self.lim)
         if settings.formulation == "condensed":
             qp = _CondensedQP

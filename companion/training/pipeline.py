@@ -13,6 +13,7 @@ import numpy as np
 
 from companion import __version__
 from companion.config import CONFIG_DIR, load_vehicle, read_toml
+from companion.core.dtmodel import FORMS
 from companion.core.integrators import AccurateSettings
 from companion.core.schema import Section
 from companion.models_io import MODELS_DIR, save_model
@@ -33,6 +34,9 @@ class ModelSpec:
     adam_steps: int
     lm_iterations: int
     restarts: int
+    form: str = "heading-invariant"
+    #: |d| per axis the sampled input box is widened by [N, N, N, N m]; None: [data]'s.
+    disturbance_bound: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -70,6 +74,9 @@ def load_training_config(path: str | Path | None = None) -> TrainingConfig:
             adam_steps=m.integer("adam_steps", minimum=0),
             lm_iterations=m.integer("lm_iterations", minimum=0),
             restarts=m.integer("restarts", minimum=1),
+            form=m.string("form", "heading-invariant", choices=FORMS),
+            disturbance_bound=m.vector("disturbance_bound", 4, None, nonnegative=True)
+            if m.has("disturbance_bound") else None,
         )
         m.done()
     models_sec.done()
@@ -127,7 +134,8 @@ def train(
     if overrides:
         spec = ModelSpec(**{**spec.__dict__, **overrides})
     params = load_vehicle(vehicle_path)
-    box = SamplingBox.for_vehicle(params, cfg.disturbance_bound, cfg.margin)
+    bound = spec.disturbance_bound if spec.disturbance_bound is not None else cfg.disturbance_bound
+    box = SamplingBox.for_vehicle(params, bound, cfg.margin)
     out = Path(out_dir) if out_dir is not None else MODELS_DIR
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -154,23 +162,26 @@ def train(
             last["it"] = it
             bar.set_postfix_str(f"{stage} mse={mse:.2e}")
 
-        result = fit(train_ds.x, train_ds.tau, train_ds.x_next, spec.T, in_scale, settings, progress)
+        result = fit(train_ds.x, train_ds.tau, train_ds.x_next, spec.T, in_scale, settings, progress, spec.form)
     pred = result.model.step(test_ds.x, test_ds.tau)
     per_output = np.mean((pred - test_ds.x_next) ** 2, axis=0)
     meta = {
         "T": spec.T,
         "hidden": spec.hidden,
+        "form": spec.form,
         "test_mse": float(per_output.mean()),
         "test_mse_per_output": per_output.tolist(),
         "train_mse": result.train_mse,
         "samples": {"train": spec.train_samples, "test": spec.test_samples},
         "seeds": {"data": spec.data_seed, "test_data": test_seed, "init": spec.init_seed},
-        "ranges": {**box.as_dict(), "disturbance_bound": list(cfg.disturbance_bound), "margin": cfg.margin},
+        "ranges": {**box.as_dict(), "disturbance_bound": list(bound), "margin": cfg.margin},
         "accurate": {"method": cfg.accurate.method, "rtol": cfg.accurate.rtol, "atol": cfg.accurate.atol},
         "optimiser": {
             "adam_steps": spec.adam_steps,
             "lm_iterations": spec.lm_iterations,
             "restarts": spec.restarts,
+            "time_limit_s": None if time_limit_s == float("inf") else time_limit_s,
+            "stopped_by": result.stopped_by,
             "fit_seconds": result.seconds,
         },
         "versions": _versions(),

@@ -19,10 +19,31 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from companion.core.dtmodel import NCHI, NU, NX, NeuralDTModel
+from companion.core.dtmodel import NCHI, NNU, NU, NX, InvariantNeuralDTModel, NeuralDTModel
 
 #: Structural linear part: positions and yaw carried forward (the network models their increments).
 A_BAR = np.diag([1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0])
+
+
+def invariant_structure(T: float) -> np.ndarray:
+    """A_nu of the heading-invariant form: g ~ (T u, T v, T w, T r, u, v, w, r) before the network, so it
+    learns what the velocities do over T beyond holding still (its targets are small residuals)."""
+    a = np.zeros((NX, NNU))
+    a[0:4, 0:4] = T * np.eye(4)
+    a[4:8, 0:4] = np.eye(4)
+    return a
+
+
+def body_targets(x: np.ndarray, x_next: np.ndarray) -> np.ndarray:
+    """What the heading-invariant network learns: (R(psi)^T (x+ - x, y+ - y), z+ - z, psi+ - psi, nu+)."""
+    c, s = np.cos(x[:, 3]), np.sin(x[:, 3])
+    dx, dy = x_next[:, 0] - x[:, 0], x_next[:, 1] - x[:, 1]
+    out = np.empty_like(x_next)
+    out[:, 0] = c * dx + s * dy
+    out[:, 1] = -s * dx + c * dy
+    out[:, 2:4] = x_next[:, 2:4] - x[:, 2:4]
+    out[:, 4:8] = x_next[:, 4:8]
+    return out
 
 
 @dataclass
@@ -56,6 +77,8 @@ class FitResult:
     train_mse: float
     history: list[tuple[str, int, float]] = field(default_factory=list)
     seconds: float = 0.0
+    #: Why the fit ended: "iterations" (its budget or LM's stopping test) or "time_limit".
+    stopped_by: str = "iterations"
 
 
 class _Net:
@@ -123,25 +146,38 @@ def fit(
     in_scale: np.ndarray,
     settings: TrainSettings,
     progress: Callable[[str, int, float], None] | None = None,
+    form: str = "heading-invariant",
 ) -> FitResult:
-    """Fit x_next ~ A_BAR x + W_o tanh(W_chi chi + W_u tau + b) + c.
+    """Fit the network of ``form``.
+
+    ``paper``: x_next ~ A_BAR x + W_o tanh(W_chi chi + W_u tau + b) + c (eq. 11, chi = (psi, u, v, w, r)).
+    ``heading-invariant``: the body-frame outputs g = :func:`body_targets` ~ A_nu nu + W_o tanh(W_nu nu +
+    W_u tau + b) + c, the rotation applied analytically (companion.core.dtmodel.InvariantNeuralDTModel).
 
     Args:
         x: states (n, 8); tau: combined inputs (n, 4); x_next: targets (n, 8) over ``T`` [s].
-        in_scale: half-widths (9,) of (psi, u, v, w, r, tau) used to scale the inputs to [-1, 1].
+        in_scale: half-widths (9,) of (psi, u, v, w, r, tau) used to scale the inputs to [-1, 1] (the
+            invariant form uses all but psi's).
         settings: optimiser settings.
         progress: called as ``progress(stage, iteration, unnormalised_mse)``.
 
     Returns:
         the exported runtime model (scalings folded in) and the training MSE (unnormalised, mean over
-        the 8 outputs).
+        the 8 outputs of x(k+1)).
     """
     t0 = time.perf_counter()
     dtype = torch.float64
     torch.manual_seed(settings.seed)
     gen = torch.Generator().manual_seed(settings.seed)
-    inp = np.concatenate([x[:, 3:8], tau], axis=1) / in_scale
-    y = x_next - x @ A_BAR.T
+    if form == "paper":
+        inp = np.concatenate([x[:, 3:8], tau], axis=1) / in_scale
+        y = x_next - x @ A_BAR.T
+    elif form == "heading-invariant":
+        in_scale = np.asarray(in_scale)[1:]
+        inp = np.concatenate([x[:, 4:8], tau], axis=1) / in_scale
+        y = body_targets(x, x_next) - x[:, 4:8] @ invariant_structure(T).T
+    else:
+        raise ValueError(f"unknown model form {form!r}")
     mu, sigma = y.mean(axis=0), y.std(axis=0)
     sigma = np.where(sigma > 1e-12, sigma, 1.0)
     xa = torch.tensor(np.concatenate([inp, np.ones((len(inp), 1))], axis=1), dtype=dtype)
@@ -157,8 +193,11 @@ def fit(
         if progress:
             progress(stage, it, loss * to_mse)
 
+    timed_out = [False]
+
     def out_of_time() -> bool:
-        return time.perf_counter() - t0 > settings.time_limit_s
+        timed_out[0] = timed_out[0] or time.perf_counter() - t0 > settings.time_limit_s
+        return timed_out[0]
 
     def init() -> _Net:
         w1 = torch.randn(eta, d + 1, generator=gen, dtype=dtype) / math.sqrt(d)
@@ -233,9 +272,10 @@ def fit(
     net = best[1]
     if settings.restarts > 1:
         net, _ = lm(net, settings.lm_iterations, "lm")
-    model = export(net, in_scale, mu, sigma, T)
+    model = export(net, in_scale, mu, sigma, T) if form == "paper" else export_invariant(net, in_scale, mu, sigma, T)
     train_mse = float(np.mean((model.step(x, tau) - x_next) ** 2))
-    return FitResult(model, train_mse, history, time.perf_counter() - t0)
+    return FitResult(model, train_mse, history, time.perf_counter() - t0,
+                     "time_limit" if timed_out[0] else "iterations")
 
 
 def export(net: _Net, in_scale: np.ndarray, mu: np.ndarray, sigma: np.ndarray, T: float) -> NeuralDTModel:
@@ -248,6 +288,23 @@ def export(net: _Net, in_scale: np.ndarray, mu: np.ndarray, sigma: np.ndarray, T
         A_bar=A_BAR.copy(),
         W_chi=w_in[:, :NCHI].copy(),
         W_u=w_in[:, NCHI : NCHI + NU].copy(),
+        b=w1[:, -1].copy(),
+        W_o=sigma[:, None] * w2[:, :-1],
+        c=sigma * w2[:, -1] + mu,
+    )
+
+
+def export_invariant(net: _Net, in_scale: np.ndarray, mu: np.ndarray, sigma: np.ndarray,
+                     T: float) -> InvariantNeuralDTModel:
+    """The same for the heading-invariant form (inputs nu and tau, ``in_scale`` (8,))."""
+    w1 = net.w1.detach().cpu().numpy()
+    w2 = net.w2.detach().cpu().numpy()
+    w_in = w1[:, :-1] / in_scale[None, :]
+    return InvariantNeuralDTModel(
+        T=float(T),
+        A_nu=invariant_structure(T),
+        W_nu=w_in[:, :NNU].copy(),
+        W_u=w_in[:, NNU : NNU + NU].copy(),
         b=w1[:, -1].copy(),
         W_o=sigma[:, None] * w2[:, :-1],
         c=sigma * w2[:, -1] + mu,
