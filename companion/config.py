@@ -82,6 +82,8 @@ def mission_from_mapping(data: dict[str, Any], source: str) -> Mission:
                     ph.number("accel", positive=True),
                     ph.number("tolerance", positive=True),
                     ph.number("timeout_s", positive=True),
+                    hold_s=ph.number("hold_s", 0.0, nonnegative=True),
+                    yaw=ph.number("yaw") if ph.has("yaw") else None,
                 )
             )
         ph.done()
@@ -136,8 +138,20 @@ class ControllerConfig:
     observer_bound: tuple[float, ...]
 
 
-def load_controller(model: str, path: str | Path | None = None, **overrides: Any) -> ControllerConfig:
+def controller_tables(path: str | Path | None = None) -> tuple[str, ...]:
+    """The model names with a ``[models.NAME]`` table in ``controller.toml``."""
+    path = Path(path) if path is not None else CONFIG_DIR / "controller.toml"
+    models = read_toml(path).get("models", {})
+    return tuple(models) if isinstance(models, dict) else ()
+
+
+def load_controller(model: str, path: str | Path | None = None, vehicle: VehicleParams | None = None,
+                    **overrides: Any) -> ControllerConfig:
     """Settings for ``model`` from ``controller.toml``: [nmpc] with the model's table on top.
+
+    The observer's bound comes from the vehicle (``vehicle``, default config/vehicle.toml): [observer]
+    ``thrust_share`` of each thrust limit, and for heave at least ``weight_share`` of the weight (trim and
+    buoyancy offsets); or an absolute ``bound`` [N, N, N, N m] instead of both.
 
     ``overrides``: [nmpc] keys that replace both (None: not overridden), validated like the file's
     (an unknown key or a value out of range is a :class:`ConfigError` naming it, source ``overrides``).
@@ -193,7 +207,18 @@ def load_controller(model: str, path: str | Path | None = None, **overrides: Any
     base.done()
     obs = root.section("observer")
     gain = obs.number("gain", positive=True, maximum=1.0)
-    bound = obs.vector("bound", 4, nonnegative=True)
+    if obs.has("bound"):
+        if obs.has("thrust_share") or obs.has("weight_share"):
+            raise obs.error("bound", "give either bound or thrust_share/weight_share, not both")
+        bound = obs.vector("bound", 4, nonnegative=True)
+    else:
+        share = obs.vector("thrust_share", 4, nonnegative=True)
+        weight_share = obs.number("weight_share", 0.0, nonnegative=True, maximum=1.0)
+        if max(share) > 1.0:
+            raise obs.error("thrust_share", f"a share of the thrust limit is at most 1, got {max(share)}")
+        params = vehicle if vehicle is not None else load_vehicle()
+        bound = tuple(s * t for s, t in zip(share, params.thrust_limits, strict=True))
+        bound = (bound[0], bound[1], max(bound[2], weight_share * params.weight), bound[3])
     obs.done()
     root.done()
     return ControllerConfig(settings, gain, bound)

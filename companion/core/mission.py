@@ -19,14 +19,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.core.references import (
+    BrakeReference,
     PathReference,
     PathSpec,
+    Reference,
     SetpointReference,
     SetpointSpec,
     StreamSpec,
     TrajectoryReference,
     TrajectorySpec,
     TrajectoryStream,
+    world_velocity,
 )
 
 PhaseSpec = TrajectorySpec | SetpointSpec | PathSpec | StreamSpec
@@ -98,6 +101,8 @@ class MissionRunner:
     _path_ended: bool = field(default=False, init=False, repr=False)
     _reached: set[int] = field(default_factory=set, init=False, repr=False)
     _items: tuple[int, ...] | None = field(default=None, init=False, repr=False)
+    # What follows the current phase on the horizon's timeline (built once per phase; see references()).
+    _ahead: list[tuple[float, Reference]] | None = field(default=None, init=False, repr=False)
 
     @property
     def items(self) -> tuple[int, ...]:
@@ -132,6 +137,7 @@ class MissionRunner:
             self.phase_start = t
             hold = SetpointSpec("hold", tuple(self.mission.start_position), 1.0, 1.0, 1.0, self.mission.hold_s)
             self.reference = SetpointReference(hold, np.asarray(self.mission.start_position), self.mission.start_yaw)
+            self._ahead = None
             ev = PhaseEvent("started", HOLD, "hold", t)
             self.events.append(ev)
             return [ev]
@@ -143,6 +149,7 @@ class MissionRunner:
         self._reached_at = None
         self._next_mark = 0
         self._path_ended = False
+        self._ahead = None
         spec = self.spec
         if isinstance(spec, TrajectorySpec):
             self.reference = TrajectoryReference(spec)
@@ -152,7 +159,7 @@ class MissionRunner:
             spec.stream.seed(x[:3], float(x[3]))
             self.reference = spec.stream
         else:
-            self.reference = SetpointReference(spec, x[:3], float(x[3]))
+            self.reference = SetpointReference(spec, x[:3], float(x[3]), world_velocity(x))
         ev = PhaseEvent("started", index, spec.name, t, item=_phase_item(spec))
         self.events.append(ev)
         return [ev, *self._marks(0.0, t)]
@@ -240,42 +247,117 @@ class MissionRunner:
             self.finished = True
         return events
 
+    # ----- the references as one timeline ------------------------------------------------------------
+    def _fixed_end(self, index: int) -> float | None:
+        """Phase-local time at which phase ``index`` (HOLD: the start hold) ends, when that is fixed by
+        time alone (a trajectory's duration, the start hold); None when it ends on the vehicle's state."""
+        if index == HOLD:
+            return self.mission.hold_s
+        spec = self.mission.phases[index]
+        return spec.duration_s if isinstance(spec, TrajectorySpec) else None
+
+    def _timeline(self) -> list[tuple[float, Reference]]:
+        """What the horizon follows from the current phase's start: (begin, reference) segments in the
+        current phase's local time, the current phase first.
+
+        A phase whose end is fixed in time is followed by the next phase as it will begin there (built
+        from the reference's end state, as :meth:`_begin` will build it from the vehicle's), and so on
+        while ends are fixed; after the last phase, its end state held at rest. A phase that ends on the
+        vehicle's state (a set-point, a path's stop, a stream) holds its own end until it does. No phase
+        is ever evaluated past its end.
+        """
+        if self._ahead is None:
+            assert self.reference is not None
+            segs: list[tuple[float, Reference]] = [(0.0, self.reference)]
+            index, begin, ref = self.index, 0.0, self.reference
+            for _ in range(8):  # phases shorter than a horizon chain; 8 covers any sensible mission
+                end = self._fixed_end(index)
+                if end is None:
+                    break
+                state = ref.states(np.array([end]), 0.0)[0]
+                begin += end
+                index += 1
+                if index >= len(self.mission.phases):
+                    segs.append((begin, BrakeReference(state[:3], world_velocity(state), float(state[3]))))
+                    break
+                ref = _provisional(self.mission.phases[index], state)
+                segs.append((begin, ref))
+            self._ahead = segs
+        return self._ahead
+
+    def _states(self, tau: np.ndarray, psi_branch: float, group: np.ndarray | None = None) -> np.ndarray:
+        """Reference states at current-phase local times ``tau`` along the timeline. ``group``: per point,
+        the time that picks its segment (default the point itself), so a difference stencil stays in one."""
+        segs = self._timeline()
+        if len(segs) == 1:
+            return segs[0][1].states(tau, psi_branch)
+        key = tau if group is None else group
+        which = np.searchsorted(np.array([b for b, _ in segs]), key, side="right") - 1
+        which = np.maximum(which, 0)
+        out = np.empty((len(tau), 8))
+        branch = psi_branch
+        for j in range(int(which.max()) + 1):
+            begin, ref = segs[j]
+            if j > 0:  # the heading continues from where the segment before ended
+                prev_begin, prev = segs[j - 1]
+                branch = float(prev.states(np.array([begin - prev_begin]), branch)[0, 3])
+            sel = which == j
+            if sel.any():
+                out[sel] = ref.states(np.maximum(tau[sel] - begin, 0.0), branch)
+        return out
+
     def horizon(self, t: float, N: int, T: float, psi_branch: float) -> np.ndarray:
-        """Reference states (N, 8) at t + T, ..., t + N T (the current phase extended past its end)."""
+        """Reference states (N, 8) at t + T, ..., t + N T along the timeline (:meth:`_timeline`)."""
         assert self.reference is not None
         tau = self.local_time(t) + T * np.arange(1, N + 1)
-        return self.reference.states(tau, psi_branch)
+        return self._states(tau, psi_branch)
 
     def references(self, t: float, N: int, T: float, psi_branch: float,
                    h: float = 1e-2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Everything a tick needs from the reference, from one evaluation of the phase's expressions.
+        """Everything a tick needs from the reference, from one evaluation of the timeline.
 
         Returns the horizon states (N, 8) at t + T, ..., t + N T, their body-frame accelerations
-        (N, 4) by central differences of step ``h``, and the reference now (8,). The times are
-        evaluated in increasing order, so the heading is continuous from now along the horizon.
+        (N, 4) by central differences of step ``h`` (taken within the segment of each step, one-sided
+        at its start), and the reference now (8,). The times are evaluated in increasing order, so the
+        heading is continuous from now along the horizon.
         """
         assert self.reference is not None
         now = self.local_time(t)
         tau = now + T * np.arange(1, N + 1)
-        lo = np.maximum(tau - h, 0.0)
+        segs = self._timeline()
+        if len(segs) == 1:
+            lo = np.maximum(tau - h, 0.0)
+        else:  # not across a join: from the segment's own begin
+            begins = np.array([b for b, _ in segs])
+            lo = np.maximum(tau - h, begins[np.maximum(np.searchsorted(begins, tau, side="right") - 1, 0)])
         pts = np.empty(1 + 3 * N)  # now, then (tau - h, tau, tau + h) per step
         pts[0] = now
         pts[1::3] = lo
         pts[2::3] = tau
         pts[3::3] = tau + h
-        S = self.reference.states(pts, psi_branch)
+        group = np.empty_like(pts)
+        group[0] = now
+        group[1::3] = group[2::3] = group[3::3] = tau
+        S = self._states(pts, psi_branch, group)
         trip = S[1:].reshape(N, 3, 8)
         accel = (trip[:, 2, 4:8] - trip[:, 0, 4:8]) / (tau + h - lo)[:, None]
         return trip[:, 1].copy(), accel, S[0].copy()
 
     def horizon_accel(self, t: float, N: int, T: float, psi_branch: float, h: float = 1e-2) -> np.ndarray:
         """Body-frame reference accelerations (N, 4) at the horizon times (central differences)."""
-        assert self.reference is not None
-        tau = self.local_time(t) + T * np.arange(1, N + 1)
-        ahead = self.reference.states(tau + h, psi_branch)[:, 4:8]
-        behind = self.reference.states(np.maximum(tau - h, 0.0), psi_branch)[:, 4:8]
-        return (ahead - behind) / (tau + h - np.maximum(tau - h, 0.0))[:, None]
+        return self.references(t, N, T, psi_branch, h)[1]
 
     def reference_now(self, t: float, psi_branch: float) -> np.ndarray:
         assert self.reference is not None
-        return self.reference.states(np.array([self.local_time(t)]), psi_branch)[0]
+        return self._states(np.array([self.local_time(t)]), psi_branch)[0]
+
+
+def _provisional(spec: PhaseSpec, state: np.ndarray) -> Reference:
+    """Phase ``spec``'s reference as it will begin from ``state`` (the previous phase's end)."""
+    if isinstance(spec, TrajectorySpec):
+        return TrajectoryReference(spec)
+    if isinstance(spec, PathSpec):
+        return PathReference(spec, state[:3], float(state[3]))
+    if isinstance(spec, StreamSpec):  # what a live stream will say is unknown: come to rest
+        return BrakeReference(state[:3], world_velocity(state), float(state[3]))
+    return SetpointReference(spec, state[:3], float(state[3]), world_velocity(state))

@@ -145,17 +145,126 @@ class SetpointSpec:
     timeout_s: float
     hold_s: float = 0.0
     items: tuple[int, ...] = ()
+    #: The heading to hold on the way [rad]; None: along the line, or (a move within ``tolerance``
+    #: horizontally, a vertical dive) the heading at the phase's start.
+    yaw: float | None = None
+
+
+#: A set-point's heading turns to the line's at this yaw rate [rad/s] and acceleration [rad/s^2] ...
+SETPOINT_YAW_RATE = 0.3
+SETPOINT_YAW_ACCEL = 0.1
+#: ... and, when it turns by more than this [rad], on the spot before the reference moves.
+TURN_FIRST_RAD = 0.35
+#: The part of the start velocity that is not along a set-point's line is blended out over this [s].
+SETPOINT_BLEND_S = 10.0
+#: Deceleration of the reference past the last phase's end [m/s^2]: the mission ends there, and the
+#: horizon sees the vehicle come to rest smoothly instead of a step to zero velocity.
+BRAKE_ACCEL = 0.1
+
+
+def world_velocity(x: np.ndarray) -> np.ndarray:
+    """(x', y', z') of a state (8,): its body velocities rotated by its heading."""
+    c, s = math.cos(float(x[3])), math.sin(float(x[3]))
+    return np.array([c * x[4] - s * x[5], s * x[4] + c * x[5], x[6]])
+
+
+class BrakeReference:
+    """From a state, straight on along its velocity, slowing to rest (a :class:`SmoothProfile` ramp of
+    peak deceleration ``accel``), heading held: what follows the last phase on the horizon's timeline."""
+
+    def __init__(self, position: np.ndarray, velocity: np.ndarray, psi: float, accel: float = BRAKE_ACCEL) -> None:
+        self.position = np.asarray(position, dtype=float).copy()
+        v = np.asarray(velocity, dtype=float)
+        speed = float(np.linalg.norm(v))
+        self.direction = v / speed if speed > 1e-9 else np.zeros(3)
+        self.psi = float(psi)
+        # The length a ramp from speed to rest takes at this deceleration: no cruise, straight down.
+        stop = 0.5 * speed * speed * math.pi / (2.0 * accel)
+        self._profile = SmoothProfile(stop, speed, 0.0, accel) if speed > 1e-9 else None
+
+    def states(self, tau: np.ndarray, psi_branch: float) -> np.ndarray:
+        tau = np.atleast_1d(np.asarray(tau, dtype=float))
+        n = len(tau)
+        psi = np.full(n, move_to_branch(np.array([self.psi]), psi_branch)[0])
+        if self._profile is None:
+            return body_reference(np.broadcast_to(self.position, (n, 3)), np.zeros((n, 3)), psi, np.zeros(n))
+        s, ds = self._profile(tau)
+        return body_reference(self.position + s[:, None] * self.direction, ds[:, None] * self.direction, psi,
+                              np.zeros(n))
+
+
+class SmoothProfile:
+    """Travel of ``length`` from speed ``v0`` to rest: ramp to ``v`` (or down to it), cruise, ramp to 0.
+
+    Each ramp is a half cosine in speed, so the acceleration is continuous (zero at each end of a ramp)
+    and peaks at ``accel``: a reference that starts and stops as a vehicle can, with no acceleration
+    step at a phase's join. A start too fast to stop within ``length`` ramps down at once, harder.
+    ``s(t)``, ``ds(t)`` for t in [0, duration]; held at (length, 0) after it.
+    """
+
+    def __init__(self, length: float, v0: float, v: float, accel: float) -> None:
+        self.length = max(float(length), 0.0)
+        v0 = max(float(v0), 0.0)
+        q = math.pi / (2.0 * accel)  # a ramp between speeds va, vb takes q |vb - va| at peak accel
+
+        def dist(va: float, vb: float) -> float:
+            return 0.5 * (va + vb) * q * abs(vb - va)
+
+        if self.length <= 1e-12:
+            ramps = [] if v0 == 0.0 else [(v0, 0.0, q * v0)]
+        elif dist(v0, 0.0) >= self.length:  # too fast: straight down to rest within the length
+            ramps = [(v0, 0.0, 2.0 * self.length / v0)]
+        else:
+            vp = v
+            if dist(v0, vp) + dist(vp, 0.0) > self.length:  # no room to reach v (> v0 here): a lower peak
+                vp = math.sqrt((self.length / q + v0 * v0) / 2.0)
+            t1, t3 = q * abs(vp - v0), q * vp
+            cruise = max(self.length - dist(v0, vp) - dist(vp, 0.0), 0.0) / vp if vp > 0 else 0.0
+            ramps = [(v0, vp, t1), (vp, vp, cruise), (vp, 0.0, t3)]
+        # (start time, start distance, va, vb, duration) per piece.
+        self._pieces = []
+        t = d = 0.0
+        for va, vb, dur in ramps:
+            if dur <= 0.0:
+                continue
+            self._pieces.append((t, d, va, vb, dur))
+            t += dur
+            d += 0.5 * (va + vb) * dur
+        self.duration = t
+        self._end = d
+
+    def __call__(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t = np.asarray(t, dtype=float)
+        s = np.full(t.shape, self._end if self._pieces else 0.0)
+        ds = np.zeros(t.shape)
+        if self._pieces:
+            s = np.where(t <= 0.0, 0.0, s)
+            ds = np.where(t <= 0.0, self._pieces[0][2], ds)
+        for t0, d0, va, vb, dur in self._pieces:
+            sel = (t > t0) & (t <= t0 + dur)
+            if not sel.any():
+                continue
+            x = (t[sel] - t0) / dur
+            s[sel] = d0 + dur * (va * x + 0.5 * (vb - va) * (x - np.sin(math.pi * x) / math.pi))
+            ds[sel] = va + 0.5 * (vb - va) * (1.0 - np.cos(math.pi * x))
+        return s, ds
 
 
 class SetpointReference:
     """Virtual reference from the vehicle's position at phase start to the target.
 
-    The reference point moves along the straight line with a trapezoidal speed profile (accel, cruise,
-    decel), so that it starts where the vehicle is and converges to the target at a feasible speed;
-    the heading points along the line (or holds the start heading for a purely vertical move).
+    The reference point moves along the straight line with a smooth trapezoidal speed profile
+    (:class:`SmoothProfile`: ramp, cruise, ramp, the acceleration continuous), so that it starts where
+    the vehicle is and converges to the target at a feasible speed. A phase joined from a moving one
+    starts as the vehicle moves: at its speed along the line, the rest of its velocity blended out over
+    SETPOINT_BLEND_S (C2 at the join). The heading turns from the vehicle's to the line's (or the phase's
+    ``yaw``) with the same kind of profile, on the spot first when the turn exceeds TURN_FIRST_RAD; a
+    move whose horizontal part is within the phase's tolerance (a vertical dive) keeps the heading at
+    the phase's start instead of turning to a direction a few millimetres of offset would give.
     """
 
-    def __init__(self, spec: SetpointSpec, start: np.ndarray, start_psi: float) -> None:
+    def __init__(self, spec: SetpointSpec, start: np.ndarray, start_psi: float,
+                 start_velocity: np.ndarray | None = None) -> None:
         self.spec = spec
         self.start = np.asarray(start, dtype=float)
         self.target = np.asarray(spec.target, dtype=float)
@@ -163,35 +272,49 @@ class SetpointReference:
         self.length = float(np.linalg.norm(delta))
         self.direction = delta / self.length if self.length > 1e-9 else np.zeros(3)
         horizontal = math.hypot(delta[0], delta[1])
-        self.heading = math.atan2(delta[1], delta[0]) if horizontal > 1e-3 else start_psi
-        v, a, length = spec.speed, spec.accel, self.length
-        # Trapezoid (or triangle when the distance is short).
-        if v * v / a > length:
-            v = math.sqrt(a * length)
-        self._v = v
-        self._t_acc = v / a if a > 0 else 0.0
-        self._d_acc = 0.5 * a * self._t_acc**2
-        self._t_cruise = (length - 2 * self._d_acc) / v if v > 0 else 0.0
-        self.arrival_s = 2 * self._t_acc + self._t_cruise
-
-    def _profile(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        a, v, ta, tc = self.spec.accel, self._v, self._t_acc, self._t_cruise
-        t = np.minimum(np.maximum(t, 0.0), self.arrival_s)  # np.clip, without its wrapper's cost
-        s = np.where(
-            t < ta,
-            0.5 * a * t**2,
-            np.where(t < ta + tc, self._d_acc + v * (t - ta), self.length - 0.5 * a * (self.arrival_s - t) ** 2),
-        )
-        ds = np.where(t < ta, a * t, np.where(t < ta + tc, v, a * (self.arrival_s - t)))
-        return s, np.maximum(ds, 0.0)
+        if spec.yaw is not None:
+            self.heading = float(spec.yaw)
+        elif horizontal > spec.tolerance:
+            self.heading = math.atan2(delta[1], delta[0])
+        else:
+            self.heading = float(start_psi)
+        # The heading: from the start's (on its branch) by the shorter way round.
+        self._psi0 = float(start_psi)
+        turn = (self.heading - self._psi0 + math.pi) % (2 * math.pi) - math.pi
+        self._turn_sign = 1.0 if turn >= 0 else -1.0
+        self._yaw = SmoothProfile(abs(turn), 0.0, SETPOINT_YAW_RATE, SETPOINT_YAW_ACCEL)
+        self.turn_s = self._yaw.duration
+        turn_first = abs(turn) > TURN_FIRST_RAD
+        self._wait = self.turn_s if turn_first else 0.0
+        sv = None if start_velocity is None else np.asarray(start_velocity, dtype=float)
+        if sv is not None and not np.all(np.isfinite(sv)):
+            sv = None
+        v0 = 0.0
+        if sv is not None and self.length > 1e-9 and not turn_first:
+            v0 = max(0.0, float(sv @ self.direction))
+        self._v_perp = np.zeros(3) if sv is None else sv - v0 * self.direction
+        self._move = SmoothProfile(self.length, v0, spec.speed, spec.accel)
+        self.arrival_s = self._wait + self._move.duration
+        self._t_blend = min(SETPOINT_BLEND_S, max(self.arrival_s, 1.0)) if np.any(self._v_perp) else 0.0
 
     def states(self, tau: np.ndarray, psi_branch: float) -> np.ndarray:
         tau = np.atleast_1d(np.asarray(tau, dtype=float))
-        s, ds = self._profile(tau)
+        s, ds = self._move(tau - self._wait)
+        if self._wait > 0.0:
+            ds = np.where(tau < self._wait, 0.0, ds)
         p = self.start + s[:, None] * self.direction
         dp = ds[:, None] * self.direction
-        psi = move_to_branch(np.full(len(tau), self.heading), psi_branch)
-        return body_reference(p, dp, psi, np.zeros(len(tau)))
+        if self._t_blend > 0.0:
+            # e(t) = v_perp t (1 - (t/tb)^2)^2: e(0) = 0, e'(0) = v_perp, e''(0) = 0; e = e' = 0 from tb on.
+            tb = self._t_blend
+            t = np.minimum(np.maximum(tau, 0.0), tb)
+            u = t / tb
+            w = 1.0 - u * u
+            p = p + (t * w * w)[:, None] * self._v_perp
+            dp = dp + (w * w - 4.0 * u * u * w)[:, None] * self._v_perp
+        theta, dtheta = self._yaw(tau)
+        psi = move_to_branch(self._psi0 + self._turn_sign * theta, psi_branch)
+        return body_reference(p, dp, psi, self._turn_sign * dtheta)
 
 
 # ----- paths through mission items ---------------------------------------------------------------
