@@ -61,11 +61,11 @@ def run_companion(
     from companion.core.autopilot import Autopilot
     from companion.link.mavlink import parse_address
     from companion.runtime import Companion, load_companion_config
-    from companion.sim import load_dt_model
+    from companion.sim import controller_key, load_dt_model, observer_bound
 
     params = load_vehicle()
     dt_model = load_dt_model(model, params)
-    ctrl = load_controller(Path(model).stem, input_delay_s=input_delay_s)
+    ctrl = load_controller(controller_key(model), input_delay_s=input_delay_s)
     missions = {p.stem: load_mission(p) for p in sorted((CONFIG_DIR / "missions").glob("*.toml"))}
     chosen = mission if mission is not None else ("paper" if start else None)
     mis = load_mission(chosen) if chosen is not None else next(iter(missions.values()))
@@ -89,14 +89,15 @@ def run_companion(
     if can_interface or can_channel:
         cfg = replace(cfg, can=replace(cfg.can, interface=can_interface or cfg.can.interface,
                                        channel=can_channel or cfg.can.channel))
-    ap = Autopilot(dt_model, params, ctrl.nmpc, mis, ctrl.observer_gain, ctrl.observer_bound)
+    bound, capped = observer_bound(ctrl.observer_bound, model)
+    ap = Autopilot(dt_model, params, ctrl.nmpc, mis, ctrl.observer_gain, bound)
     rows = CompactLog()
     writer = _LogWriter(log_path) if log_path else None
 
     def log(sample, out, tau_applied, solve_ms) -> None:
         res = out.result
         row = [sample.t, out.phase, *sample.x, *tau_applied, *([float("nan")] * 4), *out.reference[:4],
-               *out.d_hat, solve_ms, res.iterations if res else 0, res.status if res else "none"]
+               *out.d_hat, out.at_bound, solve_ms, res.iterations if res else 0, res.status if res else "none"]
         rows.append(row)
         if writer is not None:
             writer.write(row)
@@ -143,6 +144,8 @@ def run_companion(
         tlog=tlog_path,
         gcs=vars(comp.gcs.counters) if comp.gcs is not None else None,
         torch_imported="torch" in sys.modules,
+        observer_bound=[round(float(b), 6) for b in bound],
+        **({"observer_bound_capped_by_model": capped} if capped else {}),
         max_rss_mb=_max_rss_mb(),
     )
     if summary_path:

@@ -104,7 +104,7 @@ def report(tlog_path, out_dir=None, params=None, mission=None, plots: bool = Tru
     if not usable:
         raise ValueError(f"no usable nmpc_tick records in {path} (no finite state and reference)")
     rows = [[r["t"], r["phase"], *r["x"], *r["tau"], *([math.nan] * 4), *r["ref"][:4], *r["d_hat"],
-             r["solve_ms"], r["iterations"] or 0, r["status_name"]] for r in usable]
+             0, r["solve_ms"], r["iterations"] or 0, r["status_name"]] for r in usable]  # 0: at-bound not recorded
     log = SimLog(rows)
     t, phase = log.column("t"), log.column("phase").astype(int)
     T = _period(t)

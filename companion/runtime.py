@@ -304,6 +304,7 @@ class Companion:
         self.log = log
         self.progress = progress
         self.events: list[dict[str, Any]] = []
+        self._bound_told = 0  # axes whose disturbance estimate at its bound was announced (bits)
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._new_state = threading.Event()
@@ -1097,6 +1098,14 @@ class Companion:
         """STATUSTEXT on phase changes, MISSION_ITEM_REACHED, NAMED_VALUE_FLOAT err_3d [m], solve_ms,
         sqp_it, POSITION_TARGET_LOCAL_NED and the tick record, every tick."""
         gcs = self.gcs
+        new_bound = out.at_bound & ~self._bound_told
+        if new_bound:  # once per axis and run; the ticks at the bound are counted in the summary
+            self._bound_told |= new_bound
+            axes = [name for i, name in enumerate("XYZN") if new_bound & (1 << i)]
+            bound = self.ap.observer.bound
+            self.statustext("disturbance estimate at its bound on " + ", ".join(
+                f"{a} ({bound['XYZN'.index(a)]:.1f})" for a in axes) + ": trim/ballast or [observer] bounds",
+                mav.MAV_SEVERITY_WARNING)
         for ev in out.events:
             if ev.kind == "reached":
                 if ev.item is not None and self._flying_items and gcs is not None:

@@ -35,7 +35,7 @@ VELOCITY_TOLERANCE = 0.01
 LOG_COLUMNS = (
     ["t", "phase"] + ["x", "y", "z", "psi", "u", "v", "w", "r"] + ["tau_x", "tau_y", "tau_z", "tau_n"]
     + ["d_x", "d_y", "d_z", "d_n"] + ["x_ref", "y_ref", "z_ref", "psi_ref"]
-    + ["dhat_x", "dhat_y", "dhat_z", "dhat_n", "solve_ms", "sqp_iters", "status"]
+    + ["dhat_x", "dhat_y", "dhat_z", "dhat_n", "dhat_at_bound", "solve_ms", "sqp_iters", "status"]
 )
 
 
@@ -53,6 +53,43 @@ def load_dt_model(name: str, params):
             raise ValueError(f"bad RK4 model name {name!r}: expected rk4-T<step>-h<substep>") from None
         return RK4DTModel(Dynamics(params), T, h)
     return load_model(resolve_model_path(name)).model
+
+
+def trained_disturbance_bound(name: str) -> np.ndarray | None:
+    """|d| per axis the network of model ``name`` was trained for (its combined input tau + d); None for
+    RK4 models (any input) and files that do not record it."""
+    if name.startswith("rk4"):
+        return None
+    ranges = load_model(resolve_model_path(name)).meta.get("ranges", {})
+    bound = ranges.get("disturbance_bound") if isinstance(ranges, dict) else None
+    if not (isinstance(bound, list) and len(bound) == 4):
+        return None
+    return np.asarray(bound, dtype=float)
+
+
+def observer_bound(configured, model_name: str) -> tuple[np.ndarray, list[str]]:
+    """The observer's bound for model ``model_name``: the configured one, capped per axis where the
+    network was trained over less (an estimate beyond it would feed the network an input it never
+    saw). Returns the bound and the axes capped (named, for the run's summary)."""
+    bound = np.asarray(configured, dtype=float)
+    trained = trained_disturbance_bound(model_name)
+    if trained is None:
+        return bound, []
+    capped = [name for name, b, tr in zip("XYZN", bound, trained) if b > tr + 1e-9]
+    return np.minimum(bound, trained), capped
+
+
+def controller_key(name: str) -> str:
+    """The controller.toml table of model ``name``: its own name, or for a model file the name it records
+    (a file trained as nn1 and saved elsewhere flies with nn1's settings)."""
+    stem = Path(name).stem
+    if name.startswith("rk4") or not (name.endswith(".json") or Path(name).exists()):
+        return stem
+    from companion.config import controller_tables
+
+    if stem in controller_tables():
+        return stem
+    return load_model(resolve_model_path(name)).name
 
 
 @dataclass
@@ -116,7 +153,7 @@ def simulate(
     for key, value in (("horizon", horizon), ("qp_backend", qp_backend)):
         if value is not None:
             overrides[key] = value
-    ctrl = load_controller(Path(model_name).stem, **overrides)
+    ctrl = load_controller(controller_key(model_name), **overrides)
     scen = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     if plant is not None:
         scen = dataclasses.replace(scen, plant=plant)
@@ -135,7 +172,8 @@ def simulate(
     x0[3] = mis.start_yaw
     sim_plant = Plant(plant_params, scen.make_disturbance(), scen.faults, x0=x0)
     mpc = solver(model, params, ctrl.nmpc) if solver is not None else None
-    ap = Autopilot(model, params, ctrl.nmpc, mis, ctrl.observer_gain, ctrl.observer_bound, mpc=mpc)
+    bound, capped = observer_bound(ctrl.observer_bound, model_name)
+    ap = Autopilot(model, params, ctrl.nmpc, mis, ctrl.observer_gain, bound, mpc=mpc)
     failed_now: set[int] = set()
     T = model.T
     rows: list[list[Any]] = []
@@ -182,7 +220,7 @@ def simulate(
             res = out.result
             rows.append(
                 [t, out.phase, *x, *step.tau_applied, *step.disturbance, *out.reference[:4], *out.d_hat,
-                 out.solve_ms, res.iterations if res else 0, res.status if res else "none"]
+                 out.at_bound, out.solve_ms, res.iterations if res else 0, res.status if res else "none"]
             )
             if recorder is not None:
                 recorder.tick(t, out.phase, -1, recorder.mode, x, out.reference, cmd, out.d_hat, out.solve_ms,
@@ -201,6 +239,9 @@ def simulate(
     summary["seed"] = scen.seed if scen.disturbance_kind != "none" else None
     summary["plant"] = scen.plant.as_dict()
     summary["faults"] = [fault_text(f) for f in scen.faults]
+    summary["observer_bound"] = [round(float(b), 6) for b in bound]
+    if capped:
+        summary["observer_bound_capped_by_model"] = capped
     return summary, log
 
 
@@ -296,12 +337,16 @@ def summarize(log: SimLog, mission: Mission | PhaseTable, params, model: str, sc
             "max_abs_err_m": np.abs(err).max(axis=0).tolist() if len(err) else [None] * 3,
             "rms_err_m": np.sqrt((err**2).mean(axis=0)).tolist() if len(err) else [None] * 3,
             "max_3d_err_m": float(np.linalg.norm(err, axis=1).max()) if len(err) else None,
+            # The whole phase, its first SETTLE_S included: what a join costs shows here.
+            "max_3d_err_whole_m": float(np.linalg.norm(pos[sel] - ref[sel], axis=1).max()),
         }
         phases.append(entry)
     lim_v = params.speed_limit_array
     excess = np.abs(vel) / lim_v - 1.0
     solve_ms = log.column("solve_ms")
     iters = log.column("sqp_iters")
+    bound_bits = log.column("dhat_at_bound").astype(int) if "dhat_at_bound" in LOG_COLUMNS and len(t) else \
+        np.zeros(0, dtype=int)
     return {
         "model": model,
         "scenario": scenario,
@@ -317,6 +362,8 @@ def summarize(log: SimLog, mission: Mission | PhaseTable, params, model: str, sc
         "tick_ms": _stats(solve_ms),
         "sqp_iterations": {"median": float(np.median(iters)), "max": int(iters.max())} if len(iters) else {},
         "qp_solver": backend,
+        # Ticks whose disturbance estimate sat at the observer's bound, per axis (X, Y, Z, N).
+        "observer_at_bound": [int(np.count_nonzero(bound_bits & (1 << i))) for i in range(4)],
     }
 
 

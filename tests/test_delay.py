@@ -134,7 +134,8 @@ def test_the_delay_is_a_parameter():
 
 def test_compensation_over_udp_with_link_latency():
     """End to end: the companion against the lockstep SITL with 200 ms of latency each way, with and
-    without NMPC_DELAY = 0.4 s (the round trip). Compensated, the descent tracks far better."""
+    without NMPC_DELAY = 0.4 s (the round trip), and with no latency. Compensated, the descent gets back
+    most of what the latency cost (the disturbance's noise within the delay is beyond any prediction)."""
     from companion.config import load_mission
     from tests.sitl_helpers import fly_lockstep
 
@@ -143,16 +144,18 @@ def test_compensation_over_udp_with_link_latency():
     paper = load_mission("paper")
     descent = replace(paper, phases=paper.phases[:1])
     worst = {}
-    for delay in (0.0, 0.4):
+    for latency_ms, delay in ((0.0, 0.0), (200.0, 0.0), (200.0, 0.4)):
         ap = Autopilot(model, PARAMS, replace(ctrl.nmpc, input_delay_s=delay), descent, ctrl.observer_gain,
                        ctrl.observer_bound)
         ticks: list = []
-        comp, done, sent = fly_lockstep(ap, PARAMS, ticks=ticks, link_latency_ms=200.0, scenario="disturbed")
+        comp, done, sent = fly_lockstep(ap, PARAMS, ticks=ticks, link_latency_ms=latency_ms, scenario="disturbed")
         assert done
         errs = [np.linalg.norm(x[:3] - ref[:3]) for t, _, x, ref in ticks if t > 20.0]
         assert len(errs) > 50
-        worst[delay] = max(errs)
-    assert worst[0.4] < 0.6 * worst[0.0], worst
+        worst[(latency_ms, delay)] = max(errs)
+    base, late, compensated = worst[(0.0, 0.0)], worst[(200.0, 0.0)], worst[(200.0, 0.4)]
+    assert late > 1.5 * base, worst  # the latency costs much ...
+    assert compensated - base < 0.5 * (late - base), worst  # ... and compensation gets most of it back
 
 
 def test_what_acts_within_the_delay_follows_what_was_sent():

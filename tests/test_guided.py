@@ -77,7 +77,9 @@ def test_guided_setpoints_stream_stale_and_refusals(tmp_path):
                 time.sleep(0.1)
             else:
                 raise AssertionError(f"setpoint not reached: {comp.position()}")
-            m = echo()
+            end = time.monotonic() + 3.0  # the reference arrives as the vehicle does (it may lead it a little)
+            while (m := echo()) is not None and time.monotonic() < end and abs(m.x - 1.0) >= 0.05:
+                pass
             assert m is not None and abs(m.x - 1.0) < 0.05 and abs(m.z - 2.5) < 0.05
             # a stream: position + velocity at 10 Hz along +x at 0.2 m/s
             p0, vel = np.array([1.0, 0.5, 2.5]), np.array([0.2, 0.0, 0.0])

@@ -45,6 +45,8 @@ class TickOutput:
     finished: bool = False
     #: The state the tick planned from: the measured one, or with a delay the prediction at t + d.
     planned_from: np.ndarray | None = None
+    #: Axes whose disturbance estimate sits at the observer's bound (bit 1 << axis; 0: none).
+    at_bound: int = 0
 
 
 #: RK4 substep of the forward prediction through the delay [s] (eq. (3) is slow: 4 steps for 0.4 s).
@@ -214,4 +216,5 @@ class Autopilot:
         self._record(t, result.tau)
         self.observer.applied(x, result.tau if self.delay <= 0.0 else self._mean_acting(t, t + T))
         return TickOutput(result.tau, ref_now, runner.index, runner.spec.name, runner.kind, d_hat,
-                          1e3 * (time.perf_counter() - t0), result, events, planned_from=x_plan)
+                          1e3 * (time.perf_counter() - t0), result, events, planned_from=x_plan,
+                          at_bound=self.observer.at_bound)

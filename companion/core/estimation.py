@@ -40,6 +40,13 @@ class InputDisturbanceObserver:
         self.offset = np.zeros(3)
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
 
+    @property
+    def at_bound(self) -> int:
+        """The axes whose estimate sits at its bound, as bits (1 << axis): what the vehicle's offset or the
+        disturbance needs there is more than the observer may take, and the rest is left as an error."""
+        hit = (self.bound > 0.0) & (np.abs(self.d_hat) >= self.bound * (1.0 - 1e-9))
+        return int(sum(1 << i for i in np.flatnonzero(hit)))
+
     def reset(self) -> None:
         self.d_hat = np.zeros(4)
         self.offset = np.zeros(3)
