@@ -1,7 +1,7 @@
 """``companion campaign bench``: the campaign's speed, overhead, memory and kill/resume, as JSON.
 
 Each measurement runs ``companion campaign`` as a separate process (as a user would), in a temporary
-results folder, and reports what it saw together with the machine's load before and after:
+results folder (``--out DIR``: in DIR, kept), and reports what it saw together with the machine's load before and after:
 
 - ``scaling SPEC [--workers N]``: the same campaign with 1 worker, then N; the wall-time ratio of the
   whole commands (Ray's start-up included) and of their runs alone; Ray's overhead per run (time from
@@ -15,6 +15,7 @@ results folder, and reports what it saw together with the machine's load before 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -98,12 +99,20 @@ def _brief(res: dict[str, Any] | None) -> dict[str, Any] | None:
     return {k: res.get(k) for k in keep}
 
 
-def scaling(spec: str | Path, workers: int = 2, progress=print) -> dict[str, Any]:
+def _folder(keep: str | Path | None):
+    """A temporary folder, or ``keep`` (created, kept afterwards) when given."""
+    if keep is None:
+        return tempfile.TemporaryDirectory(prefix="campaign-bench-")
+    Path(keep).mkdir(parents=True, exist_ok=True)
+    return contextlib.nullcontext(str(keep))
+
+
+def scaling(spec: str | Path, workers: int = 2, progress=print, keep: str | Path | None = None) -> dict[str, Any]:
     n = len(load_spec(spec).runs)
     out: dict[str, Any] = {"bench": "scaling", "spec": str(spec), "runs": n, "cpus": os.cpu_count(),
                            "load_before": _load(), "results": {}}
     summaries = {}
-    with tempfile.TemporaryDirectory(prefix="campaign-bench-") as tmp:
+    with _folder(keep) as tmp:
         for w in (1, workers):
             progress(f"{n} runs with {w} worker(s) ...")
             wall, res, rc, err = _campaign(spec, Path(tmp) / f"w{w}", "--workers", str(w))
@@ -135,9 +144,9 @@ seeds = {{ first = 0, count = {runs} }}
 """
 
 
-def memory(runs: int = 500, workers: int = 2, progress=print) -> dict[str, Any]:
+def memory(runs: int = 500, workers: int = 2, progress=print, keep: str | Path | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {"bench": "memory", "runs": runs, "load_before": _load()}
-    with tempfile.TemporaryDirectory(prefix="campaign-bench-") as tmp:
+    with _folder(keep) as tmp:
         spec = Path(tmp) / "bench-memory.toml"
         spec.write_text(MEMORY_SPEC.format(runs=runs))
         progress(f"{runs} short runs with {workers} workers ...")
@@ -166,11 +175,11 @@ def memory(runs: int = 500, workers: int = 2, progress=print) -> dict[str, Any]:
     return out
 
 
-def kill_resume(spec: str | Path, workers: int = 2, progress=print) -> dict[str, Any]:
+def kill_resume(spec: str | Path, workers: int = 2, progress=print, keep: str | Path | None = None) -> dict[str, Any]:
     plan = load_spec(spec)
     keys = [r.key for r in plan.runs]
     out: dict[str, Any] = {"bench": "kill-resume", "spec": str(spec), "runs": len(keys), "load_before": _load()}
-    with tempfile.TemporaryDirectory(prefix="campaign-bench-") as tmp:
+    with _folder(keep) as tmp:
         folder = Path(tmp) / "out"
         cmd = [sys.executable, "-m", "companion.cli", "campaign", str(spec), "--out", str(folder), "--quiet",
                "--no-report", "--workers", str(workers)]

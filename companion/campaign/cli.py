@@ -18,7 +18,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "`bench scaling|kill-resume SPEC` or `bench memory` to measure")
     p.add_argument("args", nargs="*", metavar="DIR | WHAT [SPEC]", help="report: the results folder; bench: what")
     p.add_argument("--out", help="results folder (default runs/campaigns/<name>); report: the report's folder "
-                                 "(default DIR/report)")
+                                 "(default DIR/report); bench: keep the campaigns' folders here")
     p.add_argument("--address", help="join this Ray cluster (`auto`: the one `ray start` set up on this machine) "
                                      "instead of starting a local Ray")
     p.add_argument("--workers", type=int, help="at most this many runs at once (default: every CPU; bench "
@@ -113,11 +113,11 @@ def _bench(args: argparse.Namespace) -> int:
         if len(rest) != 1:
             raise CampaignError(f"usage: companion campaign bench {what} SPEC [--workers N]")
         fn = bench.scaling if what == "scaling" else bench.kill_resume
-        res = fn(rest[0], workers=args.workers or 2, progress=progress)
+        res = fn(rest[0], workers=args.workers or 2, progress=progress, keep=args.out)
     elif what == "memory":
         if rest:
             raise CampaignError("usage: companion campaign bench memory [--runs N] [--workers N]")
-        res = bench.memory(runs=args.runs, workers=args.workers or 2, progress=progress)
+        res = bench.memory(runs=args.runs, workers=args.workers or 2, progress=progress, keep=args.out)
     else:
         raise CampaignError(f"unknown benchmark {what!r}: scaling, kill-resume or memory")
     print(json.dumps(res, indent=1))
