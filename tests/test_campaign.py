@@ -194,6 +194,31 @@ def test_a_run_past_its_wall_time_is_recorded_as_timed_out(ray_session, tmp_path
     assert row["error"].startswith("SimulationTimeout: the run took more than 0.02 s of wall time")
 
 
+def test_a_worker_flies_from_the_bytes_it_is_sent_and_checks_the_project(tmp_path):
+    """No shared disk: the model and vehicle files come as bytes (deleted here before the run)."""
+    import dataclasses
+
+    from companion.campaign.spec import FileRef, ProjectFiles
+    from companion.campaign.worker import execute_run
+
+    vehicle = tmp_path / "heavy-vehicle.toml"
+    vehicle.write_text((CONFIG_DIR / "vehicle.toml").read_text())
+    body = FAILING.replace('controller = [{}, { velocity_margin = [5.0, 5.0, 5.0, 5.0] }, { horizon = 5 }]',
+                           'plants = [{ vehicle = "heavy-vehicle.toml", mass = 1.05 }]')
+    (run,) = load_spec(_write_spec(tmp_path, body)).runs
+    sent = {run.plant.vehicle.sha256: vehicle.read_bytes()}
+    model = Path(run.model.file.path).read_bytes()
+    vehicle.unlink()
+    res = execute_run(run, model, sent)
+    assert res["status"] == "ok", res["error"]
+    assert res["summary"]["plant"] == {"vehicle": str(vehicle), "mass": 1.05}
+    assert res["summary"]["model"] == "nn1" and res["summary"]["completed"]
+    stale = dataclasses.replace(run, project=ProjectFiles(FileRef(run.project.vehicle.path, "0" * 64),
+                                                          run.project.controller))
+    res = execute_run(stale, model, sent)
+    assert res["status"] == "setup_error" and "differs from the driver's" in res["error"]
+
+
 @pytest.mark.slow
 def test_sigkill_of_the_driver_then_resume():
     """A real SIGKILL of `companion campaign` half-way (its own local Ray), then --resume."""

@@ -216,6 +216,11 @@ def run_campaign(spec: CampaignSpec, out: str | Path, *, workers: int | None = N
             session = start_ray(address, workers, extra)
             ray = session.ray
             init_s = time.perf_counter() - t
+            from companion.campaign.spec import ProjectFiles
+
+            if ProjectFiles.current() != todo[0].project:  # Ray has just shipped config/: the one keyed?
+                raise CampaignError("config/vehicle.toml or config/controller.toml changed while the campaign was "
+                                    "starting; run it again")
             rss.samples.append((skipped, round(_rss_mb() or 0.0, 1)))
             # At most --workers runs in flight, and no more than the CPUs there are (so none waits in
             # Ray's queue: a run's wall-time limit counts from its hand-over).
@@ -245,6 +250,8 @@ def run_campaign(spec: CampaignSpec, out: str | Path, *, workers: int | None = N
                     run, submitted = in_flight.pop(ref)
                     result, why = _collect(ray, ref, ref in cancelled)
                     cancelled.discard(ref)
+                    if result is not None and result["status"] == "setup_error":
+                        raise CampaignError(f"a worker cannot run this campaign: {result['error']}")
                     if result is None:
                         lost.append((run.index, why))
                         progress.note(f"  run {run.index} lost ({why}); not recorded: --resume runs it again")

@@ -72,6 +72,10 @@ def materialise(ref: FileRef, data: bytes, name: str) -> Path:
     return path
 
 
+class ProjectMismatch(RuntimeError):
+    """This worker's project is not the driver's: no run can be trusted here (not a run's failure)."""
+
+
 def check_project(run: Run) -> None:
     """The worker's vehicle.toml and controller.toml must be the ones the driver keyed the run with."""
     from companion.config import CONFIG_DIR
@@ -80,7 +84,7 @@ def check_project(run: Run) -> None:
         here = CONFIG_DIR / name
         digest = hashlib.sha256(here.read_bytes()).hexdigest()
         if digest != ref.sha256:
-            raise RuntimeError(f"{here} on {socket.gethostname()} differs from the driver's {ref.path} "
+            raise ProjectMismatch(f"{here} on {socket.gethostname()} differs from the driver's {ref.path} "
                                f"(sha256 {digest[:12]} vs {ref.sha256[:12]})")
 
 
@@ -120,7 +124,8 @@ def execute_run(run: Run, model_bytes: bytes | None, vehicles: dict[str, bytes])
     """Fly the run; never raises for the run's own errors: they come back as ``status`` and ``error``.
 
     ``status``: ``ok`` (the loop ran to its end; ``summary.completed`` says whether the mission did),
-    ``failed`` (it raised: ``error`` and ``traceback``) or ``timeout`` (past ``max_wall_s``).
+    ``failed`` (it raised: ``error`` and ``traceback``) or ``timeout`` (past ``max_wall_s``);
+    ``setup_error``: the worker's project is not the driver's (the driver stops: nothing is recorded).
     ``own_s``: the run's wall time on the worker (what Ray's overhead is compared with).
     """
     from companion.sim import SimulationTimeout
@@ -130,6 +135,8 @@ def execute_run(run: Run, model_bytes: bytes | None, vehicles: dict[str, bytes])
     out: dict[str, Any] = {"status": "ok", "summary": None, "error": None, "traceback": None}
     try:
         out["summary"] = simulate_run(run, model_bytes, vehicles)
+    except ProjectMismatch as exc:
+        out.update(status="setup_error", error=str(exc))
     except SimulationTimeout as exc:
         out.update(status="timeout", error=f"SimulationTimeout: {exc}", traceback=traceback.format_exc())
     except Exception as exc:  # noqa: BLE001 - any error of the run is its result
