@@ -186,6 +186,9 @@ class CompactLog(SimLog):
     def rows(self) -> list[list[Any]]:  # type: ignore[override]
         return [[*r.tolist(), st] for r, st in zip(self._array(), self._status)]
 
+    def statuses(self) -> list[str]:
+        return list(self._status)
+
     def column(self, name: str) -> np.ndarray:
         i = LOG_COLUMNS.index(name)
         if i == self._n_num:

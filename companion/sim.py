@@ -100,6 +100,10 @@ class SimLog:
         i = LOG_COLUMNS.index(name)
         return np.array([r[i] for r in self.rows], dtype=float)
 
+    def statuses(self) -> list[str]:
+        """The solve status of each tick (the last column, text)."""
+        return [str(r[-1]) for r in self.rows]
+
 
 def simulate(
     model_name: str = "nn1",
@@ -317,6 +321,9 @@ def summarize(log: SimLog, mission: Mission | PhaseTable, params, model: str, sc
     ref = np.column_stack([log.column(c) for c in ("x_ref", "y_ref", "z_ref")])
     tau = np.column_stack([log.column(c) for c in ("tau_x", "tau_y", "tau_z", "tau_n")])
     vel = np.column_stack([log.column(c) for c in ("u", "v", "w", "r")])
+    solve_ms = log.column("solve_ms")
+    iters = log.column("sqp_iters")
+    status = np.array(log.statuses(), dtype=object)
     phases = []
     if isinstance(mission, PhaseTable):
         info = list(zip(mission.names, mission.kinds, strict=True))
@@ -339,12 +346,15 @@ def summarize(log: SimLog, mission: Mission | PhaseTable, params, model: str, sc
             "max_3d_err_m": float(np.linalg.norm(err, axis=1).max()) if len(err) else None,
             # The whole phase, its first SETTLE_S included: what a join costs shows here.
             "max_3d_err_whole_m": float(np.linalg.norm(pos[sel] - ref[sel], axis=1).max()),
+            # How the SQP did in this phase (all its ticks): ticks not "converged", iterations, tick time.
+            "ticks": int(sel.sum()),
+            "not_converged": int(np.count_nonzero(status[sel] != "converged")),
+            "sqp_iterations_median": float(np.median(iters[sel])),
+            "tick_ms_median": float(np.median(solve_ms[sel])),
         }
         phases.append(entry)
     lim_v = params.speed_limit_array
     excess = np.abs(vel) / lim_v - 1.0
-    solve_ms = log.column("solve_ms")
-    iters = log.column("sqp_iters")
     bound_bits = log.column("dhat_at_bound").astype(int) if "dhat_at_bound" in LOG_COLUMNS and len(t) else \
         np.zeros(0, dtype=int)
     return {

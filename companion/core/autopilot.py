@@ -25,6 +25,7 @@ import numpy as np
 from companion.core.dtmodel import DTModel
 from companion.core.dynamics import Dynamics
 from companion.core.estimation import InputDisturbanceObserver
+from companion.core.guidance import underactuated_headings
 from companion.core.integrators import rk4_step
 from companion.core.mission import Mission, MissionRunner, PhaseEvent
 from companion.core.nmpc import NNSQP, NMPCSettings, SolveResult
@@ -49,6 +50,8 @@ class TickOutput:
     at_bound: int = 0
 
 
+#: The sway axis: without its thruster the references take the guidance's headings (core/guidance.py).
+SWAY = 1
 #: RK4 substep of the forward prediction through the delay [s] (eq. (3) is slow: 4 steps for 0.4 s).
 DELAY_STEP_S = 0.1
 
@@ -207,10 +210,13 @@ class Autopilot:
             raise ValueError("the state predicted through the input delay is not finite")
         N, T = self.settings.horizon, self.model.T
         x_ref, accel, ref_now = runner.references(t_plan, N, T, float(x_plan[3]))
-        if t_plan != t:
-            ref_now = runner.reference_now(t, float(x[3]))  # what the measured state is compared with
         # Feed-forward u_d: the thrust that makes the model follow the reference, less the disturbance.
         u_ref = self.dynamics.inverse(x_ref, accel) - d_hat
+        if SWAY in self.failed_axes:  # no sway force: head where the force is needed (core/guidance.py)
+            x_ref = underactuated_headings(x_ref, u_ref, ref_now, x_plan[:3], T)
+            u_ref = self.dynamics.inverse(x_ref, accel) - d_hat
+        if t_plan != t:
+            ref_now = runner.reference_now(t, float(x[3]))  # what the measured state is compared with
         deadline = None if budget_s is None else t0 + budget_s
         result = self.mpc.solve(x_plan, x_ref, d_hat, runner.kind, u_ref, self.observer.offset, deadline)
         self._record(t, result.tau)

@@ -143,9 +143,10 @@ class MissionRunner:
             return [ev]
         return self._begin(0, t, x)
 
-    def _begin(self, index: int, t: float, x: np.ndarray) -> list[PhaseEvent]:
+    def _begin(self, index: int, t: float, x: np.ndarray, clock: float | None = None) -> list[PhaseEvent]:
+        """Phase ``index`` begins at tick ``t`` from state ``x``; its clock from ``clock`` (default t)."""
         self.index = index
-        self.phase_start = t
+        self.phase_start = t if clock is None else min(float(clock), t)
         self._reached_at = None
         self._next_mark = 0
         self._path_ended = False
@@ -162,7 +163,7 @@ class MissionRunner:
             self.reference = SetpointReference(spec, x[:3], float(x[3]), world_velocity(x))
         ev = PhaseEvent("started", index, spec.name, t, item=_phase_item(spec))
         self.events.append(ev)
-        return [ev, *self._marks(0.0, t)]
+        return [ev, *self._marks(self.local_time(t), t)]
 
     def _reach(self, seqs, t: float) -> list[PhaseEvent]:
         out = []
@@ -206,7 +207,9 @@ class MissionRunner:
                 return []
             ev = PhaseEvent("completed", HOLD, "hold", t)
             self.events.append(ev)
-            return [ev, *self._begin(0, t, x)]
+            # A phase that ends at a fixed time hands over at that time, not at the tick that sees it:
+            # the next phase's clock runs from there, as the horizon's timeline expected.
+            return [ev, *self._begin(0, t, x, clock=self.phase_start + self.mission.hold_s)]
         spec, tau = self.spec, self.local_time(t)
         done, failed, reason = False, False, ""
         events: list[PhaseEvent] = []
@@ -242,7 +245,8 @@ class MissionRunner:
         self.events.append(ev)
         events.append(ev)
         if self.index + 1 < len(self.mission.phases):
-            events += self._begin(self.index + 1, t, x)
+            end = self._fixed_end(self.index)
+            events += self._begin(self.index + 1, t, x, clock=None if end is None else self.phase_start + end)
         else:
             self.finished = True
         return events
