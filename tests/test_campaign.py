@@ -104,6 +104,7 @@ def test_one_worker_gives_identical_runs(smoke_two_workers, smoke_spec, tmp_path
     for key in rows1:
         assert deterministic(rows1[key]["summary"]) == deterministic(rows2[key]["summary"]), key
         assert "tick_ms" in rows1[key]["summary"]  # what was left out is really there
+        assert deterministic(rows1[key]["summary"]) != rows1[key]["summary"]
 
 
 def test_resume_after_interrupt_and_torn_line(ray_session, smoke_spec, tmp_path):

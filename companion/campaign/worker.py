@@ -23,8 +23,9 @@ from typing import Any
 
 from companion.campaign.spec import FileRef, Run
 
-#: Timing fields of a run's summary: they change from one identical run to the next (wall clock).
-WALL_CLOCK_FIELDS = ("tick_ms",)
+#: Timing fields of a run's summary, at any depth (``tick_ms``, a phase's ``tick_ms_median``): wall
+#: clock, they change from one identical run to the next.
+WALL_CLOCK_PREFIX = "tick_ms"
 
 _TMP: Path | None = None
 _CODE: str | None = None
@@ -152,8 +153,10 @@ def execute_run(run: Run, model_bytes: bytes | None, vehicles: dict[str, bytes])
     return out
 
 
-def deterministic(summary: dict[str, Any] | None) -> dict[str, Any] | None:
+def deterministic(summary: Any) -> Any:
     """The summary without its wall-clock fields: equal for two runs of the same configuration."""
-    if summary is None:
-        return None
-    return {k: v for k, v in summary.items() if k not in WALL_CLOCK_FIELDS}
+    if isinstance(summary, dict):
+        return {k: deterministic(v) for k, v in summary.items() if not k.startswith(WALL_CLOCK_PREFIX)}
+    if isinstance(summary, list):
+        return [deterministic(v) for v in summary]
+    return summary
