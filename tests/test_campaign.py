@@ -181,6 +181,10 @@ def test_a_run_that_raises_is_recorded_and_the_others_go_on(ray_session, tmp_pat
     capsys.readouterr()
     assert cli.main(shlex.split(bad["command"])[1:]) == 2
     assert capsys.readouterr().err.strip() == f"error: {bad['error'].split(': ', 1)[1]}"
+    # Resumed, the failed run is not run again, and the campaign still exits 1 for it.
+    assert cli.main(["campaign", str(spec.path), "--out", str(tmp_path / "out"), "--resume", "--quiet",
+                     "--no-report"]) == 1
+    assert "3 runs (3 done before, 1 of them failed or timed out): 0 ran" in capsys.readouterr().out
 
 
 def test_a_run_past_its_wall_time_is_recorded_as_timed_out(ray_session, tmp_path):

@@ -61,11 +61,12 @@ def _run(args: argparse.Namespace) -> int:
               + (f" ({'; '.join(extra)})" if extra else "") + f" -> {out}", file=sys.stderr, flush=True)
     summary = run_campaign(spec, out, workers=args.workers, address=args.address, resume=args.resume,
                            show_progress=not args.quiet, report=not args.no_report)
-    bad = summary["failed"] + summary["timeout"] + summary["lost"]
+    bad = summary["failed"] + summary["timeout"] + summary["lost"] + summary["not_ok_before"]
     if args.json:
         print(json.dumps(summary, indent=1))
     else:
-        print(f"{summary['runs']} runs ({summary['skipped']} done before): {summary['ok']} ran to the end "
+        before = f", {summary['not_ok_before']} of them failed or timed out" if summary["not_ok_before"] else ""
+        print(f"{summary['runs']} runs ({summary['skipped']} done before{before}): {summary['ok']} ran to the end "
               f"({summary['completed']} completed the mission), {summary['failed']} failed, {summary['timeout']} "
               f"timed out, {summary['lost']} lost; {summary['wall_s']:.1f} s with {summary['workers']} workers")
         print(f"results: {out}/runs.jsonl, {out}/runs.csv" + (f"; report: {summary['report']}"

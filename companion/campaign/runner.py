@@ -296,6 +296,7 @@ def run_campaign(spec: CampaignSpec, out: str | Path, *, workers: int | None = N
     summary: dict[str, Any] = {
         "campaign": spec.name, "spec": spec.path, "out": str(out), "runs": len(spec.runs), "skipped": skipped,
         "ran": sum(counts.values()), **counts, "lost": len(lost), "completed": completed,
+        "not_ok_before": len(store.not_ok & {r.key for r in spec.runs}),
         "address": session.address if session else None, "workers": window,
         "wall_s": time.perf_counter() - t_start, "ray_init_s": init_s, "runs_wall_s": runs_wall,
         "own_s": _stats(own), "latency_s": _stats(latency), "overhead_s": _stats(overhead), "write_s": _stats(write),

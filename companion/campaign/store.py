@@ -184,6 +184,7 @@ class ResultStore:
                     self.phases.append(p["name"])
         atomic_write(self.out / CSV, _csv_text(self.done.values(), self.phases, header=True))
         self.done_keys = set(self.done)
+        self.not_ok = {k for k, row in self.done.items() if row["status"] != "ok"}  # failed or timed out
         self.codes: dict[str | None, int] = {}
         for row in self.done.values():
             self.codes[row.get("code_sha256")] = self.codes.get(row.get("code_sha256"), 0) + 1
