@@ -87,6 +87,7 @@ def save_model(path: str | Path, model: NeuralModel, name: str, meta: dict[str, 
     text = json.dumps(model_to_dict(model, name, meta), indent=1)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
     try:
+        os.fchmod(fd, 0o644)  # mkstemp makes it 0600; a model file is no secret
         with os.fdopen(fd, "w") as fh:
             fh.write(text + "\n")
         os.replace(tmp, path)

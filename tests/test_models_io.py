@@ -71,3 +71,44 @@ def test_truncated_file(saved):
 def test_unknown_name_lists_known():
     with pytest.raises(ModelFileError, match="known: .*nn1"):
         resolve_model_path("nn9")
+
+
+def test_forms_round_trip_and_old_files_load_as_the_papers(tmp_path):
+    from companion.core.dtmodel import InvariantNeuralDTModel, NeuralDTModel
+    from companion.models_io import VERSION
+    from tests.conftest import random_invariant_network
+
+    inv = random_invariant_network(np.random.default_rng(2))
+    path = tmp_path / "inv.json"
+    save_model(path, inv, "inv", {})
+    data = json.loads(path.read_text())
+    assert data["form"] == "heading-invariant" and data["version"] == VERSION and "A_nu" in data["weights"]
+    mf = load_model(path)
+    assert isinstance(mf.model, InvariantNeuralDTModel)
+    x, u = np.full(8, 0.1), np.ones(4)
+    assert np.array_equal(mf.model.step(x, u), inv.step(x, u))
+    assert (path.stat().st_mode & 0o777) & 0o044  # readable by others, as any file the user writes
+    # A version 1 file (no form) is the paper's form.
+    old = tmp_path / "old.json"
+    save_model(old, random_network(np.random.default_rng(3)), "old", {})
+    edit(old, lambda d: (d.__setitem__("version", 1), d.pop("form")))
+    assert isinstance(load_model(old).model, NeuralDTModel)
+    shipped = load_model(resolve_model_path("nn1-paper"))  # as shipped before the form existed
+    assert shipped.model.form == "paper" and json.loads(shipped.path.read_text())["version"] == 1
+
+
+@pytest.mark.parametrize("mutate,message", [
+    (lambda d: d.__setitem__("form", "cubic"), "unknown model form 'cubic'"),
+    (lambda d: d.pop("form"), "unknown model form None"),
+    (lambda d: d.__setitem__("form", "paper"), "the weights of a paper model must hold"),
+    (lambda d: (d.__setitem__("version", 1)), "a version 1 model file is of the paper's form"),
+])
+def test_a_form_that_does_not_match_is_refused_by_name(tmp_path, mutate, message):
+    from tests.conftest import random_invariant_network
+
+    path = tmp_path / "inv.json"
+    save_model(path, random_invariant_network(np.random.default_rng(4)), "inv", {})
+    edit(path, mutate)
+    with pytest.raises(ModelFileError, match=message.replace("(", r"\(")) as info:
+        load_model(path)
+    assert str(path) in str(info.value)

@@ -81,7 +81,11 @@ def test_simulate_results_unchanged_by_tlog(run):
 
     summary, log, _ = run
     plain, plain_log = simulate("nn1", "nominal", short_mission())
-    assert plain["phases"] == summary["phases"] and plain["violations"] == summary["violations"]
+
+    def untimed(phases):  # each phase's median tick time is wall clock
+        return [{k: v for k, v in p.items() if k != "tick_ms_median"} for p in phases]
+
+    assert untimed(plain["phases"]) == untimed(summary["phases"]) and plain["violations"] == summary["violations"]
     assert [r[:-3] for r in plain_log.rows] == [r[:-3] for r in log.rows]  # all but the timings/status
 
 

@@ -43,7 +43,10 @@ def run(models_dir: str | Path | None = None, accurate_samples: int = 40) -> dic
     dyn = Dynamics(params)
     acc = cfg.accurate
     tests = {name: load_dataset(models_dir / f"{name}.test.npz") for name in ("nn1", "nn2")}
-    by_T = {ds.T: ds for ds in tests.values()}
+    # Table 2's comparison (RK4, the paper's form) on the paper's held-out sets where they are shipped.
+    paper_sets = {name: load_dataset(models_dir / f"{name}-paper.test.npz") for name in ("nn1", "nn2")
+                  if (models_dir / f"{name}-paper.test.npz").exists()}
+    by_T = {ds.T: ds for ds in {**tests, **paper_sets}.values()}
     acc_us: dict[float, float] = {}
     for T, ds in by_T.items():
         k = min(accurate_samples, len(ds.x))
@@ -56,11 +59,13 @@ def run(models_dir: str | Path | None = None, accurate_samples: int = 40) -> dic
     out: dict[str, Any] = {}
     train_samples = {}
     entries = []
-    extra = [n for n in ("nn1-large", "nn2-large") if (models_dir / f"{n}.json").exists()]
+    extra = [n for n in ("nn1-large", "nn2-large", "nn1-paper", "nn2-paper") if (models_dir / f"{n}.json").exists()]
+    forms: dict[str, str] = {}
     for name in ("nn1", "nn2", *extra):
         mf = load_model(models_dir / f"{name}.json")
         ds = load_dataset(models_dir / f"{name}.test.npz") if name in extra else tests[name]
         entries.append((name, mf.model, ds))
+        forms[name] = mf.model.form
         train_samples[name] = mf.meta.get("samples", {}).get("train")
     entries.append(("rk4_h0.25", RK4DTModel(dyn, 0.25, 0.25), by_T[0.25]))
     entries.append(("rk4_h1", RK4DTModel(dyn, 1.0, 1.0), by_T[1.0]))
@@ -91,6 +96,13 @@ def run(models_dir: str | Path | None = None, accurate_samples: int = 40) -> dic
             eval_us=eval_us,
             ratio=eval_us / acc_us[ds.T],
         )
+        if name in forms:
+            entry["form"] = forms[name]
+            base = name.split("-")[0]
+            if forms[name] != "paper" and base in paper_sets:
+                # The same network on the paper form's held-out set (a box inside its own): side by side.
+                ps = paper_sets[base]
+                entry["mse_on_paper_set"] = float(np.mean((model.step(ps.x, ps.tau) - ps.x_next) ** 2))
         out[name] = entry
     out["accurate"] = {
         "method": acc.method,
@@ -108,9 +120,10 @@ def run(models_dir: str | Path | None = None, accurate_samples: int = 40) -> dic
 def format_table(res: dict[str, Any]) -> str:
     names = ("x", "y", "z", "psi", "u", "v", "w", "r")
     lines = [
-        f"{'model':<10} {'T [s]':>6} {'MSE':>10} {'eval [us]':>10} {'ratio':>8} {'diverged':>9}   worst output",
+        f"{'model':<10} {'T [s]':>6} {'MSE':>10} {'eval [us]':>10} {'ratio':>8} {'diverged':>9}   worst output"
+        "   (form; MSE on the paper form's held-out set)",
     ]
-    for key in ("nn1", "nn2", "nn1-large", "nn2-large", "rk4_h0.25", "rk4_h1"):
+    for key in ("nn1", "nn2", "nn1-large", "nn2-large", "nn1-paper", "nn2-paper", "rk4_h0.25", "rk4_h1"):
         if key not in res:
             continue
         e = res[key]
@@ -118,6 +131,8 @@ def format_table(res: dict[str, Any]) -> str:
         lines.append(
             f"{key:<10} {e['T']:>6g} {e['mse']:>10.2e} {e['eval_us']:>10.1f} {e['ratio']:>8.4f} "
             f"{str(e.get('diverged', '-')):>9}   {names[worst]} ({e['mse_per_output'][worst]:.1e})"
+            + (f"   ({e['form']}" + (f"; {e['mse_on_paper_set']:.2e}" if "mse_on_paper_set" in e else "") + ")"
+               if "form" in e else "")
         )
     acc = res["accurate"]
     lines.append(
