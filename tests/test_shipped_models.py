@@ -7,8 +7,8 @@ from companion.core.integrators import integrate_accurate
 from companion.models_io import MODELS_DIR, load_model
 from companion.training.pipeline import load_dataset
 
-SHIPPED = [("nn1", 1.0, 48), ("nn2", 0.25, 40)] + [
-    (n, T, h) for n, T, h in (("nn1-large", 1.0, 128), ("nn2-large", 0.25, 80)) if (MODELS_DIR / f"{n}.json").exists()
+SHIPPED = [("nn1", 1.0, 48), ("nn2", 0.25, 40), ("nn1-paper", 1.0, 48), ("nn2-paper", 0.25, 40)] + [
+    (n, T, h) for n, T, h in (("nn1-large", 1.0, 96), ("nn2-large", 0.25, 80)) if (MODELS_DIR / f"{n}.json").exists()
 ]
 
 
@@ -19,8 +19,9 @@ def test_shipped_model_matches_its_record(name, T, hidden):
     ds = load_dataset(MODELS_DIR / f"{name}.test.npz")
     per = np.mean((mf.model.step(ds.x, ds.tau) - ds.x_next) ** 2, axis=0)
     assert per.mean() == pytest.approx(mf.meta["test_mse"], rel=1e-9)
-    # Far better than the RK4 baseline of Table 2 (MSE 0.036) and than predicting "no change".
-    assert per.mean() < 1e-4
+    # Far better than the RK4 baseline of Table 2 (MSE 0.036) and than predicting "no change"; the
+    # heading-invariant form, which does not learn the rotation, better than the paper's form.
+    assert per.mean() < (1e-4 if mf.model.form == "paper" else 2e-5)
 
 
 @pytest.mark.parametrize("name,T,hidden", SHIPPED)
