@@ -3,10 +3,12 @@
 Each measurement runs ``companion campaign`` as a separate process (as a user would), in a temporary
 results folder (``--out DIR``: in DIR, kept), and reports what it saw together with the machine's load before and after:
 
-- ``scaling SPEC [--workers N]``: the same campaign with 1 worker, then N; the wall-time ratio of the
-  whole commands (Ray's start-up included) and of their runs alone; Ray's overhead per run (time from
-  handing a run to Ray to its row being written, less the run's own time on its worker); whether the
-  per-run results are identical (they must be: runs are deterministic).
+- ``scaling SPEC [--workers N]``: first the machine's own scaling without Ray (the spec's first run
+  as ``companion simulate``, alone, then N at once); then the same campaign with 1 worker, then N: the
+  wall-time ratio of the whole commands (Ray's start-up included) and of their runs alone; Ray's
+  overhead per run (time from handing a run to Ray to its row being written, less the run's own time
+  on its worker); whether the per-run results are identical (they must be: runs are deterministic).
+  Each campaign reports the CPU seconds other processes used meanwhile (``foreign_cpu_s``).
 - ``memory [--runs 500]``: a campaign of that many short runs (smoke-line's first phase, one seed
   each); the driver's resident memory as the runs finish.
 - ``kill-resume SPEC``: SIGKILL the driver once half the runs are recorded, then ``--resume``; checks
@@ -22,6 +24,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -77,25 +80,88 @@ def _load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
+_TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def _cpu_table() -> dict[int, tuple[int, float]]:
+    """pid -> (ppid, CPU seconds used so far) of every process (from /proc)."""
+    out = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        fields = _proc_stat(int(stat.parent.name))
+        if fields is not None and len(fields) > 12:
+            out[int(stat.parent.name)] = (int(fields[1]), (int(fields[11]) + int(fields[12])) / _TICK)
+    return out
+
+
+class _ForeignCpu(threading.Thread):
+    """CPU seconds used, while a measurement runs, by processes that are not its own (another user's
+    training, a test suite): sampled twice a second, so a timing taken on a busy machine says so."""
+
+    def __init__(self, root_pid: int) -> None:
+        super().__init__(daemon=True)
+        self.root = root_pid
+        self.foreign_s = 0.0
+        self.peak: dict[str, float] = {}
+        self._halt = threading.Event()
+
+    def run(self) -> None:
+        me = os.getpid()
+        last = _cpu_table()
+        while not self._halt.wait(0.5):
+            now = _cpu_table()
+            ours, todo = {me, self.root}, [me, self.root]
+            children: dict[int, list[int]] = {}
+            for pid, (ppid, _) in now.items():
+                children.setdefault(ppid, []).append(pid)
+            while todo:
+                for c in children.get(todo.pop(), []):
+                    if c not in ours:
+                        ours.add(c)
+                        todo.append(c)
+            for pid, (_, cpu) in now.items():
+                if pid in ours or pid not in last:
+                    continue
+                d = cpu - last[pid][1]
+                if d > 0:
+                    self.foreign_s += d
+                    try:
+                        name = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()[:80]
+                    except OSError:
+                        name = str(pid)
+                    self.peak[name] = self.peak.get(name, 0.0) + d
+            last = now
+
+    def stop(self) -> dict[str, Any]:
+        self._halt.set()
+        self.join()
+        top = sorted(self.peak.items(), key=lambda kv: -kv[1])[:3]
+        return {"foreign_cpu_s": round(self.foreign_s, 1), "foreign_top": [[n, round(c, 1)] for n, c in top if c >= 1]}
+
+
 def _campaign(spec: str | Path, out: Path, *extra: str) -> tuple[float, dict[str, Any] | None, int, str]:
-    """Run ``companion campaign`` in a fresh process: (wall s, its --json, exit code, stderr tail)."""
+    """Run ``companion campaign`` in a fresh process: (wall s, its --json plus the CPU other processes
+    used meanwhile, exit code, stderr tail)."""
     cmd = [sys.executable, "-m", "companion.cli", "campaign", str(spec), "--out", str(out), "--json", "--quiet",
            "--no-report", *extra]
     t = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    watch = _ForeignCpu(proc.pid)
+    watch.start()
+    stdout, stderr = proc.communicate()
     wall = time.perf_counter() - t
+    foreign = watch.stop()
     try:
-        res = json.loads(proc.stdout)
+        res = {**json.loads(stdout), **foreign}
     except ValueError:
         res = None
-    return wall, res, proc.returncode, proc.stderr[-2000:]
+    return wall, res, proc.returncode, stderr[-2000:]
 
 
 def _brief(res: dict[str, Any] | None) -> dict[str, Any] | None:
     if res is None:
         return None
     keep = ("runs", "ran", "ok", "failed", "timeout", "lost", "workers", "wall_s", "ray_init_s", "runs_wall_s",
-            "own_s", "overhead_s", "write_s", "overhead_fraction")
+            "own_s", "overhead_s", "write_s", "overhead_fraction", "foreign_cpu_s", "foreign_top")
     return {k: res.get(k) for k in keep}
 
 
@@ -107,10 +173,35 @@ def _folder(keep: str | Path | None):
     return contextlib.nullcontext(str(keep))
 
 
+def _machine_baseline(command: list[str], workers: int) -> dict[str, Any]:
+    """The machine's own scaling, without Ray: one ``companion simulate`` alone, then ``workers`` at once
+    (one BLAS thread each, as Ray's workers). Throughput gain = workers x alone / slowest of them."""
+    cmd = [sys.executable, "-m", "companion.cli", *command[1:]]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+    def batch(k: int) -> list[float]:
+        t = time.perf_counter()
+        procs = [subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+                 for _ in range(k)]
+        walls = []
+        for p in procs:
+            p.wait()
+            walls.append(time.perf_counter() - t)
+        return walls
+
+    alone = batch(1)[0]
+    together = batch(workers)
+    return {"command": " ".join(command), "alone_s": alone, f"{workers}_at_once_s": together,
+            "throughput_gain": workers * alone / max(together)}
+
+
 def scaling(spec: str | Path, workers: int = 2, progress=print, keep: str | Path | None = None) -> dict[str, Any]:
-    n = len(load_spec(spec).runs)
+    plan = load_spec(spec)
+    n = len(plan.runs)
     out: dict[str, Any] = {"bench": "scaling", "spec": str(spec), "runs": n, "cpus": os.cpu_count(),
                            "load_before": _load(), "results": {}}
+    progress(f"the machine without Ray: one run alone, then {workers} at once ...")
+    out["machine_baseline"] = _machine_baseline(plan.runs[0].command_args(), workers)
     summaries = {}
     with _folder(keep) as tmp:
         for w in (1, workers):
