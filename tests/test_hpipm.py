@@ -87,7 +87,10 @@ def test_defaults_give_the_condensed_plan_within_the_sqp_tolerance(nn2, params):
         res = [mpc.solve(x0, ref, d, kind) for kind in ("trajectory", "setpoint", "trajectory")]
         assert all(r.qp_failures == 0 for r in res)
         plans.append(np.array([r.plan for r in res]))
-    assert np.max(np.abs(plans[1] - plans[0]) / params.thrust_limit_array) < 0.1 * settings.eps
+    rel = np.abs(plans[1] - plans[0]) / params.thrust_limit_array
+    # What is applied (each plan's first input) to well within eps; the rest of the plan within eps: near
+    # the horizon's end the yaw input barely moves the cost, and the two solvers settle it differently.
+    assert rel[:, 0].max() < 0.1 * settings.eps and rel.max() < settings.eps
 
 
 def test_tracks_like_the_condensed_formulation():

@@ -346,41 +346,57 @@ class InvariantNeuralDTModel:
         w = np.hstack([self.W_nu, w_u])  # (eta, 4 + k)
         return np.ascontiguousarray((self.W_o.T[:, :, None] * w[:, None, :]).reshape(self.hidden, -1))
 
-    def jacobians(self, psi: np.ndarray, g: np.ndarray, phi: np.ndarray,
-                  basis: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def jacobians(self, psi: np.ndarray, g: np.ndarray, phi: np.ndarray, basis: np.ndarray | None = None,
+                  out: np.ndarray | None = None, rot: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """A (N, 8, 8) and B (N, 8, k) of eq. (13) along a rollout: headings psi (N,) of x(k), body
-        outputs g (N, 8) and activations phi (N, eta) of each step. ``basis``: :meth:`jacobian_basis`.
+        outputs g (N, >= 2) and activations phi (N, eta) of each step. ``basis``: :meth:`jacobian_basis`.
+        ``out``: a buffer (N, 8, 8 + k) from :meth:`jacobian_buffer` to write into (A and B are views
+        of it); ``rot``: exp(i psi), when the rollout has it (:class:`InvariantRollout`).
 
         d x+ / d psi = dR/dpsi g_p (the rotation's exact derivative); d x+ / d nu and d x+ / du are the
         network's Jacobian with the horizontal rows rotated by R(psi).
         """
         K = self.jacobian_basis() if basis is None else basis
         n = phi.shape[0]
+        AB = self.jacobian_buffer(n, K.shape[1] // NX - NNU) if out is None else out
         J = ((1.0 - phi * phi) @ K).reshape(n, NX, -1)
         J[:, :, :NNU] += self.A_nu
-        c, s = np.cos(psi)[:, None], np.sin(psi)[:, None]
-        A = np.zeros((n, NX, NX))
-        A[:, 0, 0] = A[:, 1, 1] = A[:, 2, 2] = A[:, 3, 3] = 1.0
-        A[:, 0, 3] = -s[:, 0] * g[:, 0] - c[:, 0] * g[:, 1]
-        A[:, 1, 3] = c[:, 0] * g[:, 0] - s[:, 0] * g[:, 1]
-        j0, j1 = J[:, 0, :], J[:, 1, :]
-        rot0, rot1 = c * j0 - s * j1, s * j0 + c * j1
-        A[:, 0, 4:8], A[:, 1, 4:8] = rot0[:, :NNU], rot1[:, :NNU]
-        A[:, 2:8, 4:8] = J[:, 2:8, :NNU]
-        B = np.empty((n, NX, J.shape[2] - NNU))
-        B[:, 0], B[:, 1] = rot0[:, NNU:], rot1[:, NNU:]
-        B[:, 2:] = J[:, 2:, NNU:]
-        return A, B
+        rot = np.exp(1j * np.asarray(psi)) if rot is None else rot
+        h = J[:, 1, :] * 1j  # rows x, y as x + i y, rotated by R(psi)
+        h += J[:, 0, :]
+        h *= rot[:, None]
+        AB[:, 0, 4:] = h.real
+        AB[:, 1, 4:] = h.imag
+        AB[:, 2:8, 4:] = J[:, 2:8, :]
+        dp = rot * (g[:, 0] + 1j * g[:, 1])  # R(psi) g_p; dR/dpsi g_p = i R(psi) g_p
+        AB[:, 0, 3] = -dp.imag
+        AB[:, 1, 3] = dp.real
+        return AB[:, :, :NX], AB[:, :, NX:]
+
+    @staticmethod
+    def jacobian_buffer(n: int, k: int = NU) -> np.ndarray:
+        """[A | B] (n, 8, 8 + k) for :meth:`jacobians` of ``n`` steps and ``k`` inputs, its constants set."""
+        AB = np.zeros((n, NX, NX + k))
+        AB[:, 0, 0] = AB[:, 1, 1] = AB[:, 2, 2] = AB[:, 3, 3] = 1.0
+        return AB
 
     def step_and_input_jacobian(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """x(k+1) and B = d x(k+1) / d u at one point (the observer needs only these)."""
         x = np.asarray(x, dtype=float)
-        g, phi = self.body(x[4:8], np.asarray(u, dtype=float))
-        Jb = ((1.0 - phi * phi) @ self._K_u).reshape(NX, NU)
+        nu = x[4:8]
+        phi = np.tanh(self.W_nu @ nu + self.W_u @ np.asarray(u, dtype=float) + self.b)
+        g = self.A_nu @ nu + self.W_o @ phi + self.c
+        B = ((1.0 - phi * phi) @ self._K_u).reshape(NX, NU)
         c, s = math.cos(x[3]), math.sin(x[3])
-        B = Jb.copy()
-        B[0], B[1] = c * Jb[0] - s * Jb[1], s * Jb[0] + c * Jb[1]
-        return self._compose(x, g), B
+        b0 = B[0].copy()
+        B[0] = c * b0 - s * B[1]
+        B[1] = s * b0 + c * B[1]
+        nxt = g.copy()
+        nxt[0] = x[0] + c * g[0] - s * g[1]
+        nxt[1] = x[1] + s * g[0] + c * g[1]
+        nxt[2] = x[2] + g[2]
+        nxt[3] = x[3] + g[3]
+        return nxt, B
 
     def linearize(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         X = np.asarray(X, dtype=float)
@@ -395,31 +411,39 @@ class InvariantRollout:
     """Rollouts of one horizon of an :class:`InvariantNeuralDTModel` into one buffer.
 
     Only the velocities recur through the network, so the loop is three numpy calls a step on rows
-    [nu(k), zu(k), tanh(z(k)), 1] (written in place); the body-frame increments, headings and positions
-    follow for the whole horizon at once (a product, a cumulative sum, one rotation). After :meth:`run`:
-    :attr:`X` the states (N+1, 8), :attr:`g` the body outputs (N, 8), :attr:`phi` the activations
-    (N, eta): what :meth:`InvariantNeuralDTModel.jacobians` needs. Views, overwritten by the next run.
+    [x(k), zu(k), tanh(z(k)), 1] (written in place, the state's first 8 columns); the body-frame
+    increments, headings and positions follow for the whole horizon at once (a product, a cumulative
+    sum, one rotation as complex numbers). After :meth:`run`: :attr:`X` the states (N+1, 8), :attr:`g`
+    the body outputs (N, 4: dx_b, dy_b, dz, dpsi), :attr:`rot` exp(i psi(k)) of each step and
+    :attr:`phi` the activations (N, eta): what :meth:`InvariantNeuralDTModel.jacobians` needs. Views,
+    overwritten by the next run.
     """
 
     def __init__(self, model: InvariantNeuralDTModel, horizon: int) -> None:
         eta = model.hidden
         self.model = model
         self.horizon = horizon
-        zu0, phi0 = NNU, NNU + eta
-        self._V = np.zeros((horizon + 1, NNU + 2 * eta + 1))
+        zu0, phi0 = NX, NX + eta
+        self._V = np.zeros((horizon + 1, NX + 2 * eta + 1))
         self._V[:, -1] = 1.0
+        self.X = self._V[:, :NX]
         self.ZU = self._V[:horizon, zu0:phi0]
         self.phi = self._V[:horizon, phi0:phi0 + eta]
-        self.X = np.zeros((horizon + 1, NX))
-        self.g = np.zeros((horizon, NX))
-        self._w_z = np.ascontiguousarray(np.hstack([model.W_nu, np.eye(eta)]))
-        out = np.hstack([model.A_nu, np.zeros((NX, eta)), model.W_o, model.c[:, None]])  # on a whole row
+        self.g = np.zeros((horizon, 4))  # (dx_b, dy_b, dz, dpsi) of each step; the velocities are in X
+        self._gc = self.g.view(np.complex128)[:, 0]  # dx_b + i dy_b
+        self.rot = np.zeros(horizon, dtype=np.complex128)
+        self._xc = self._V[:, 0:2].view(np.complex128)[:, 0]  # x + i y of each state
+        w_x = np.zeros((eta, NX))
+        w_x[:, 4:8] = model.W_nu
+        self._w_z = np.ascontiguousarray(np.hstack([w_x, np.eye(eta)]))
+        out = np.hstack([np.zeros((NX, 4)), model.A_nu, np.zeros((NX, eta)), model.W_o, model.c[:, None]])
         self._w_vel = np.ascontiguousarray(out[4:8])
         self._w_rest_t = np.ascontiguousarray(out[0:4].T)
         self._zn = [self._V[k, :phi0] for k in range(horizon + 1)]
-        self._nu = [self._V[k, :NNU] for k in range(horizon + 1)]
+        self._nu = [self._V[k, 4:NX] for k in range(horizon + 1)]
         self._h = [self._V[k, phi0:phi0 + eta] for k in range(horizon)]
         self._v = [self._V[k] for k in range(horizon)]
+        self._cum = np.zeros(horizon, dtype=np.complex128)
 
     def run(self, x0: np.ndarray, zu: np.ndarray) -> np.ndarray:
         """States from x0 (8,) given the input part of the hidden layer zu (N, eta): W_u u(k) + b."""
@@ -427,26 +451,23 @@ class InvariantRollout:
         zn, nus, hs, vs = self._zn, self._nu, self._h, self._v
         dot, tanh = np.dot, np.tanh
         N = self.horizon
+        V, X = self._V, self.X
         self.ZU[:] = zu
-        nus[0][:] = x0[4:8]
+        X[0] = x0
         for k in range(N):
             h = hs[k]
             dot(w_z, zn[k], out=h)
             tanh(h, out=h)
             dot(w_vel, vs[k], out=nus[k + 1])
-        V, X, g = self._V, self.X, self.g
-        g[:, 0:4] = V[:N] @ self._w_rest_t
-        g[:, 4:8] = V[1:, :NNU]
-        X[0] = x0
-        X[1:, 4:8] = g[:, 4:8]
-        np.cumsum(g[:, 3], out=X[1:, 3])
-        X[1:, 3] += x0[3]
-        psi = X[:N, 3]
-        c, s = np.cos(psi), np.sin(psi)
-        np.cumsum(c * g[:, 0] - s * g[:, 1], out=X[1:, 0])
-        np.cumsum(s * g[:, 0] + c * g[:, 1], out=X[1:, 1])
-        np.cumsum(g[:, 2], out=X[1:, 2])
-        X[1:, 0:3] += x0[0:3]
+        g, rot, cum = self.g, self.rot, self._cum
+        np.dot(V[:N], self._w_rest_t, out=g)  # (dx_b, dy_b, dz, dpsi) per step
+        np.cumsum(g[:, 2:4], axis=0, out=X[1:, 2:4])  # depth and heading
+        X[1:, 2:4] += x0[2:4]
+        # The horizontal increments rotated by each step's heading, as complex numbers, then summed.
+        np.exp(1j * X[:N, 3], out=rot)
+        np.multiply(rot, self._gc, out=cum)
+        np.cumsum(cum, out=cum)
+        np.add(cum, complex(x0[0], x0[1]), out=self._xc[1:])
         return X
 
 

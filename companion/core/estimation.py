@@ -20,6 +20,8 @@ import numpy as np
 
 from companion.core.dtmodel import DTModel
 
+_BITS = np.array([1, 2, 4, 8])
+
 
 class InputDisturbanceObserver:
     """Args:
@@ -35,6 +37,7 @@ class InputDisturbanceObserver:
         self.model = model
         self.gain = float(gain)
         self.bound = np.asarray(bound, dtype=float)
+        self._at = np.where(self.bound > 0.0, self.bound * (1.0 - 1e-9), np.inf)  # at the bound from here
         self.offset_bound = float(offset_bound)
         self.d_hat = np.zeros(4)
         self.offset = np.zeros(3)
@@ -44,8 +47,7 @@ class InputDisturbanceObserver:
     def at_bound(self) -> int:
         """The axes whose estimate sits at its bound, as bits (1 << axis): what the vehicle's offset or the
         disturbance needs there is more than the observer may take, and the rest is left as an error."""
-        hit = (self.bound > 0.0) & (np.abs(self.d_hat) >= self.bound * (1.0 - 1e-9))
-        return int(sum(1 << i for i in np.flatnonzero(hit)))
+        return int((np.abs(self.d_hat) >= self._at) @ _BITS)
 
     def reset(self) -> None:
         self.d_hat = np.zeros(4)

@@ -103,6 +103,7 @@ class MissionRunner:
     _items: tuple[int, ...] | None = field(default=None, init=False, repr=False)
     # What follows the current phase on the horizon's timeline (built once per phase; see references()).
     _ahead: list[tuple[float, Reference]] | None = field(default=None, init=False, repr=False)
+    _begins: np.ndarray = field(default_factory=lambda: np.zeros(1), init=False, repr=False)
 
     @property
     def items(self) -> tuple[int, ...]:
@@ -287,16 +288,17 @@ class MissionRunner:
                 ref = _provisional(self.mission.phases[index], state)
                 segs.append((begin, ref))
             self._ahead = segs
+            self._begins = np.array([b for b, _ in segs])
         return self._ahead
 
     def _states(self, tau: np.ndarray, psi_branch: float, group: np.ndarray | None = None) -> np.ndarray:
         """Reference states at current-phase local times ``tau`` along the timeline. ``group``: per point,
         the time that picks its segment (default the point itself), so a difference stencil stays in one."""
         segs = self._timeline()
-        if len(segs) == 1:
-            return segs[0][1].states(tau, psi_branch)
         key = tau if group is None else group
-        which = np.searchsorted(np.array([b for b, _ in segs]), key, side="right") - 1
+        if len(segs) == 1 or float(key.max()) < segs[1][0]:  # all within the current phase (most ticks)
+            return segs[0][1].states(tau, psi_branch)
+        which = np.searchsorted(self._begins, key, side="right") - 1
         which = np.maximum(which, 0)
         out = np.empty((len(tau), 8))
         branch = psi_branch
@@ -329,10 +331,10 @@ class MissionRunner:
         now = self.local_time(t)
         tau = now + T * np.arange(1, N + 1)
         segs = self._timeline()
-        if len(segs) == 1:
+        if len(segs) == 1 or float(tau[-1]) < segs[1][0]:
             lo = np.maximum(tau - h, 0.0)
         else:  # not across a join: from the segment's own begin
-            begins = np.array([b for b, _ in segs])
+            begins = self._begins
             lo = np.maximum(tau - h, begins[np.maximum(np.searchsorted(begins, tau, side="right") - 1, 0)])
         pts = np.empty(1 + 3 * N)  # now, then (tau - h, tau, tau + h) per step
         pts[0] = now

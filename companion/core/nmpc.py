@@ -409,9 +409,14 @@ class _InvariantPredictor(_NeuralPredictor):
     """The same for an :class:`InvariantNeuralDTModel`: its rollouts keep the headings and body-frame
     outputs as well, and the Jacobians rotate the network's (no wrap anywhere)."""
 
+    def __init__(self, model: InvariantNeuralDTModel, N: int, act: np.ndarray, lim: np.ndarray) -> None:
+        super().__init__(model, N, act, lim)  # type: ignore[arg-type]
+        # One Jacobian buffer, rewritten by each linearisation (the QP copies what it keeps).
+        self._out = model.jacobian_buffer(N, len(act))
+
     def linearize(self, slot: int, X: np.ndarray, Ua: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ro = self.slots[slot]
-        return self.model.jacobians(ro.X[:-1, 3], ro.g, ro.phi, self._basis)
+        return self.model.jacobians(ro.X[:-1, 3], ro.g, ro.phi, self._basis, self._out, ro.rot)
 
 
 class _GenericPredictor:

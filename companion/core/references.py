@@ -221,32 +221,34 @@ class SmoothProfile:
             t1, t3 = q * abs(vp - v0), q * vp
             cruise = max(self.length - dist(v0, vp) - dist(vp, 0.0), 0.0) / vp if vp > 0 else 0.0
             ramps = [(v0, vp, t1), (vp, vp, cruise), (vp, 0.0, t3)]
-        # (start time, start distance, va, vb, duration) per piece.
-        self._pieces = []
+        # (start time, start distance, va, vb, duration) per piece, as arrays for a vectorised look-up.
+        pieces = []
         t = d = 0.0
         for va, vb, dur in ramps:
             if dur <= 0.0:
                 continue
-            self._pieces.append((t, d, va, vb, dur))
+            pieces.append((t, d, va, vb, dur))
             t += dur
             d += 0.5 * (va + vb) * dur
         self.duration = t
         self._end = d
+        self._n = len(pieces)
+        if pieces:
+            self._t0, self._d0, self._va, self._vb, self._dur = (np.array(c) for c in zip(*pieces))
+            self._dv = self._vb - self._va
 
     def __call__(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         t = np.asarray(t, dtype=float)
-        s = np.full(t.shape, self._end if self._pieces else 0.0)
-        ds = np.zeros(t.shape)
-        if self._pieces:
-            s = np.where(t <= 0.0, 0.0, s)
-            ds = np.where(t <= 0.0, self._pieces[0][2], ds)
-        for t0, d0, va, vb, dur in self._pieces:
-            sel = (t > t0) & (t <= t0 + dur)
-            if not sel.any():
-                continue
-            x = (t[sel] - t0) / dur
-            s[sel] = d0 + dur * (va * x + 0.5 * (vb - va) * (x - np.sin(math.pi * x) / math.pi))
-            ds[sel] = va + 0.5 * (vb - va) * (1.0 - np.cos(math.pi * x))
+        if self._n == 0:
+            return np.zeros(t.shape), np.zeros(t.shape)
+        k = np.searchsorted(self._t0, t, side="right") - 1
+        np.clip(k, 0, self._n - 1, out=k)
+        dur = self._dur[k]
+        x = np.minimum(np.maximum((t - self._t0[k]) / dur, 0.0), 1.0)
+        va, dv = self._va[k], self._dv[k]
+        px = math.pi * x
+        s = self._d0[k] + dur * (va * x + 0.5 * dv * (x - np.sin(px) / math.pi))
+        ds = va + 0.5 * dv * (1.0 - np.cos(px))
         return s, ds
 
 
