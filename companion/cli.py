@@ -81,6 +81,15 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             bench_mpc.plot_horizons(res, args.plot)
         print(json.dumps(res, indent=1) if args.json else bench_mpc.format_table(res))
         return 0
+    if args.what == "suite":
+        from companion.bench import suite
+
+        if not args.campaign:
+            print("error: bench suite needs --campaign DIR (a campaign's results folder)", file=sys.stderr)
+            return 2
+        res = suite.run(args.campaign)
+        print(json.dumps(res, indent=1) if args.json else suite.format_table(res))
+        return 0 if not res["misses"] and not res["failed"] else 1
     if args.what == "faults":
         from companion.bench import faults as bench_faults
 
@@ -294,7 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("bench", help="benchmarks that print figures")
-    p.add_argument("what", choices=["model", "mpc", "startup", "faults"])
+    p.add_argument("what", choices=["model", "mpc", "startup", "faults", "suite"])
+    p.add_argument("--campaign", metavar="DIR",
+                   help="suite: the results folder of the robustness campaign (docs/controller.md)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--quick", action="store_true",
                    help="mpc: a small set (N 10 and 40, 30 s of Phase 3); faults: a subset, 60 s of Phase 3")
