@@ -236,6 +236,33 @@ def test_sigkill_of_the_driver_then_resume():
     assert res["resumed_ran"] == res["runs"] - res["rows_at_kill"]
 
 
+def test_progress_counts_runs_failures_and_time_left():
+    import io
+
+    from companion.campaign.progress import Progress
+
+    def row(i, status):
+        return {"index": i, "status": status, "factors": {"mission": "m", "seed": None}, "own_s": 0.1,
+                "summary": {"completed": True} if status == "ok" else None,
+                "error": None if status == "ok" else "ValueError: boom\nmore"}
+
+    plain = io.StringIO()
+    p = Progress(4, done=1, stream=plain, tty=False)
+    p.update(row(1, "ok"))
+    p.update(row(2, "failed"))
+    lines = plain.getvalue().splitlines()
+    assert lines[0].startswith("[2/4] ok") and "failed 0, ETA" in lines[0]
+    assert lines[1].startswith("[3/4] failed") and "ValueError: boom" in lines[1] and "failed 1, ETA" in lines[1]
+    assert p.eta_s() is not None and p.eta_s() >= 0
+    bar = io.StringIO()
+    p = Progress(4, done=1, stream=bar, tty=True)
+    p.update(row(1, "ok"))
+    p.update(row(2, "failed"))
+    p.close()
+    text = bar.getvalue()
+    assert "3/4" in text and "failed=1" in text and "run 2 failed: ValueError: boom" in text
+
+
 # ----- the report ------------------------------------------------------------------------------------
 def test_report_lists_the_worst_run_with_a_command_that_reproduces_it(smoke_two_workers, tmp_path, capsys):
     from companion import cli

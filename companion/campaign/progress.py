@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from typing import Any, TextIO
@@ -12,6 +13,14 @@ def _duration(seconds: float) -> str:
     h, rem = divmod(seconds, 3600)
     m, s = divmod(rem, 60)
     return f"{h}h{m:02d}m{s:02d}s" if h else (f"{m}m{s:02d}s" if m else f"{s}s")
+
+
+def _columns(stream: TextIO) -> int:
+    """The terminal's width (0 for a terminal that has none, e.g. a bare pty: plain lines there)."""
+    try:
+        return os.get_terminal_size(stream.fileno()).columns
+    except (OSError, ValueError, AttributeError):
+        return 0
 
 
 class Progress:
@@ -26,7 +35,7 @@ class Progress:
         self.failed = 0
         self._session_done = 0
         self._t0 = time.perf_counter()
-        self.tty = self.stream.isatty() if tty is None else tty
+        self.tty = self.stream.isatty() and _columns(self.stream) > 0 if tty is None else tty
         self._bar = None
         if enabled and self.tty:
             from tqdm import tqdm
