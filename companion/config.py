@@ -146,15 +146,17 @@ def controller_tables(path: str | Path | None = None) -> tuple[str, ...]:
 
 
 def load_controller(model: str, path: str | Path | None = None, vehicle: VehicleParams | None = None,
-                    **overrides: Any) -> ControllerConfig:
+                    overrides: dict[str, Any] | None = None, **more: Any) -> ControllerConfig:
     """Settings for ``model`` from ``controller.toml``: [nmpc] with the model's table on top.
 
     The observer's bound comes from the vehicle (``vehicle``, default config/vehicle.toml): [observer]
     ``thrust_share`` of each thrust limit, and for heave at least ``weight_share`` of the weight (trim and
     buoyancy offsets); or an absolute ``bound`` [N, N, N, N m] instead of both.
 
-    ``overrides``: [nmpc] keys that replace both (None: not overridden), validated like the file's
-    (an unknown key or a value out of range is a :class:`ConfigError` naming it, source ``overrides``).
+    ``overrides`` (and keyword arguments, for the common ones): [nmpc] keys that replace both (None: not
+    overridden), validated like the file's (an unknown key or a value out of range is a
+    :class:`ConfigError` naming it, source ``overrides``). Pass user input as ``overrides``: a key named
+    like a parameter of this function is then still an [nmpc] key, refused as unknown.
     """
     path = Path(path) if path is not None else CONFIG_DIR / "controller.toml"
     root = Section(read_toml(path), str(path))
@@ -164,7 +166,7 @@ def load_controller(model: str, path: str | Path | None = None, vehicle: Vehicle
     if not models.has(key):
         raise ConfigError(str(path), f"models.{model}", f"no controller settings for model {model!r}")
     per = models.section(key)
-    given = Section({k: v for k, v in overrides.items() if v is not None}, "overrides", "nmpc")
+    given = Section({k: v for k, v in {**(overrides or {}), **more}.items() if v is not None}, "overrides", "nmpc")
 
     def pick(name: str, reader: str, *args: Any, **kw: Any) -> Any:
         sec = given if given.has(name) else per if per.has(name) else base

@@ -157,7 +157,7 @@ def simulate(
     for key, value in (("horizon", horizon), ("qp_backend", qp_backend)):
         if value is not None:
             overrides[key] = value
-    ctrl = load_controller(controller_key(model_name), **overrides)
+    ctrl = load_controller(controller_key(model_name), overrides=overrides)
     scen = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     if plant is not None:
         scen = dataclasses.replace(scen, plant=plant)
@@ -256,8 +256,14 @@ class SimulationTimeout(RuntimeError):
 def fault_text(fault: ThrusterFault) -> str:
     """``Y:failed@300`` (the ``--fault`` form): axis, kind, start and, for stuck / weakened, the value."""
     axis = next(k for k, v in AXES.items() if v == fault.axis)
-    value = f":{fault.value:g}" if fault.kind != "failed" else ""
-    return f"{axis}:{fault.kind}{value}@{fault.start_s:g}"
+    value = f":{exact_number(fault.value)}" if fault.kind != "failed" else ""
+    return f"{axis}:{fault.kind}{value}@{exact_number(fault.start_s)}"
+
+
+def exact_number(v: float) -> str:
+    """``300`` for 300.0, ``0.5`` for 0.5, the shortest text that reads back as the same float otherwise."""
+    short = f"{v:g}"
+    return short if float(short) == v else repr(float(v))
 
 
 def parse_fault(text: str) -> ThrusterFault:

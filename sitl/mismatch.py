@@ -100,10 +100,14 @@ class PlantSpec:
 
     def cli_args(self) -> list[str]:
         """The ``--plant KEY=VALUE`` arguments that rebuild this spec (``companion simulate``)."""
+        def num(v: float) -> str:  # the shortest text that reads back as the same float
+            short = f"{v:g}"
+            return short if float(short) == v else repr(float(v))
+
         args = []
         for key, value in self.as_dict().items():
-            text = ",".join(f"{v:g}" for v in value) if isinstance(value, list) else (
-                value if isinstance(value, str) else f"{value:g}")
+            text = ",".join(num(v) for v in value) if isinstance(value, list) else (
+                value if isinstance(value, str) else num(value))
             args += ["--plant", f"{key}={text}"]
         return args
 

@@ -113,3 +113,21 @@ def test_simulate_command_takes_the_overrides(capsys):
     assert s["seed"] == 3 and s["plant"] == {"damping": 0.9} and s["faults"] == ["Y:failed@5"]
     assert s["horizon"] == 8
     assert main(["simulate", "--plant", "mass=2,2", "--json"]) == 2
+
+
+def test_texts_keep_every_digit_and_overrides_cannot_reach_the_loaders_parameters():
+    spec = PlantSpec(mass=(1.0512345,) * 4, weight=1.0000001)
+    assert PlantSpec.parse([a for a in spec.cli_args() if a != "--plant"]) == spec
+    fault = parse_fault("X:weakened:0.123456789@300.5")
+    assert parse_fault(fault_text(fault)) == fault
+    with pytest.raises(ConfigError, match="path"):  # an [nmpc] key, unknown: not the file to read
+        load_controller("nn1", overrides={"path": "/nonexistent.toml"})
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered in sqrt:RuntimeWarning")
+def test_a_reference_that_is_not_finite_is_an_error_naming_the_phase(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text('name = "bad"\n[[phases]]\nname = "sinks"\nkind = "trajectory"\nduration_s = 30.0\n'
+                    'x = "0.1*t"\ny = "0"\nz = "sqrt(10 - t)"\n')
+    with pytest.raises(ValueError, match="'sinks'.*not finite"):
+        simulate("nn1", "nominal", str(path))

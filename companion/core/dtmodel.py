@@ -357,10 +357,11 @@ class InvariantNeuralDTModel:
         network's Jacobian with the horizontal rows rotated by R(psi).
         """
         K = self.jacobian_basis() if basis is None else basis
-        n = phi.shape[0]
-        AB = self.jacobian_buffer(n, K.shape[1] // NX - NNU) if out is None else out
-        J = ((1.0 - phi * phi) @ K).reshape(n, NX, -1)
-        J[:, :, :NNU] += self.A_nu
+        n, k = phi.shape[0], K.shape[1] // NX - NNU
+        AB = self.jacobian_buffer(n, k) if out is None else out
+        J = ((1.0 - phi * phi) @ K)
+        J += self._structure(k)  # A_nu in the velocity columns, flattened like K's rows
+        J = J.reshape(n, NX, -1)
         rot = np.exp(1j * np.asarray(psi)) if rot is None else rot
         h = J[:, 1, :] * 1j  # rows x, y as x + i y, rotated by R(psi)
         h += J[:, 0, :]
@@ -373,6 +374,15 @@ class InvariantNeuralDTModel:
         AB[:, 1, 3] = dp.real
         return AB[:, :, :NX], AB[:, :, NX:]
 
+    def _structure(self, k: int) -> np.ndarray:
+        """A_nu padded with k zero input columns and flattened: what the Jacobian adds to the network's."""
+        cache = self.__dict__.setdefault("_structure_cache", {})
+        if k not in cache:
+            a = np.zeros((NX, NNU + k))
+            a[:, :NNU] = self.A_nu
+            cache[k] = a.ravel()
+        return cache[k]
+
     @staticmethod
     def jacobian_buffer(n: int, k: int = NU) -> np.ndarray:
         """[A | B] (n, 8, 8 + k) for :meth:`jacobians` of ``n`` steps and ``k`` inputs, its constants set."""
@@ -384,18 +394,19 @@ class InvariantNeuralDTModel:
         """x(k+1) and B = d x(k+1) / d u at one point (the observer needs only these)."""
         x = np.asarray(x, dtype=float)
         nu = x[4:8]
-        phi = np.tanh(self.W_nu @ nu + self.W_u @ np.asarray(u, dtype=float) + self.b)
-        g = self.A_nu @ nu + self.W_o @ phi + self.c
+        z = self.W_nu @ nu
+        z += self.W_u @ np.asarray(u, dtype=float)
+        z += self.b
+        phi = np.tanh(z)
+        nxt = self.W_o @ phi
+        nxt += self.c
+        nxt += self.A_nu @ nu  # g: (dx_b, dy_b, dz, dpsi, u+, v+, w+, r+)
         B = ((1.0 - phi * phi) @ self._K_u).reshape(NX, NU)
         c, s = math.cos(x[3]), math.sin(x[3])
-        b0 = B[0].copy()
-        B[0] = c * b0 - s * B[1]
-        B[1] = s * b0 + c * B[1]
-        nxt = g.copy()
-        nxt[0] = x[0] + c * g[0] - s * g[1]
-        nxt[1] = x[1] + s * g[0] + c * g[1]
-        nxt[2] = x[2] + g[2]
-        nxt[3] = x[3] + g[3]
+        rot = np.array([[c, -s], [s, c]])
+        B[0:2] = rot @ B[0:2]
+        nxt[0:2] = rot @ nxt[0:2]
+        nxt[0:4] += x[0:4]
         return nxt, B
 
     def linearize(self, X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -461,12 +472,13 @@ class InvariantRollout:
             dot(w_vel, vs[k], out=nus[k + 1])
         g, rot, cum = self.g, self.rot, self._cum
         np.dot(V[:N], self._w_rest_t, out=g)  # (dx_b, dy_b, dz, dpsi) per step
-        np.cumsum(g[:, 2:4], axis=0, out=X[1:, 2:4])  # depth and heading
+        acc = np.add.accumulate  # np.cumsum without its Python wrapper (a tenth of this rollout's time)
+        acc(g[:, 2:4], axis=0, out=X[1:, 2:4])  # depth and heading
         X[1:, 2:4] += x0[2:4]
         # The horizontal increments rotated by each step's heading, as complex numbers, then summed.
         np.exp(1j * X[:N, 3], out=rot)
         np.multiply(rot, self._gc, out=cum)
-        np.cumsum(cum, out=cum)
+        acc(cum, out=cum)
         np.add(cum, complex(x0[0], x0[1]), out=self._xc[1:])
         return X
 
