@@ -131,3 +131,19 @@ def test_a_reference_that_is_not_finite_is_an_error_naming_the_phase(tmp_path):
                     'x = "0.1*t"\ny = "0"\nz = "sqrt(10 - t)"\n')
     with pytest.raises(ValueError, match="'sinks'.*not finite"):
         simulate("nn1", "nominal", str(path))
+
+
+def test_the_sitl_flies_the_scenarios_plant():
+    import dataclasses
+
+    from sitl.vehicle import SitlOptions, SitlVehicle
+
+    scen = dataclasses.replace(load_scenario("nominal"), plant=PlantSpec.parse(["weight=1.05", "damping=0.9"]))
+    v = SitlVehicle(BASE, scen, SitlOptions(bind=("127.0.0.1", 0)))
+    try:
+        assert v.plant.params.weight == pytest.approx(1.05 * BASE.weight)
+        assert v.plant.params.linear_damping[0] == pytest.approx(0.9 * BASE.linear_damping[0])
+        assert v.params is BASE  # the thrusters' full scale stays the vehicle file's
+    finally:
+        v.stop()
+        v.ep.close()
