@@ -145,5 +145,4 @@ def test_the_sitl_flies_the_scenarios_plant():
         assert v.plant.params.linear_damping[0] == pytest.approx(0.9 * BASE.linear_damping[0])
         assert v.params is BASE  # the thrusters' full scale stays the vehicle file's
     finally:
-        v.stop()
-        v.ep.close()
+        v.close()
