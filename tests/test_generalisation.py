@@ -138,3 +138,32 @@ def test_the_underactuated_mode_turns_into_a_straight_leg():
     t, y = log.column("t"), log.column("y")
     assert abs(float(y[np.searchsorted(t, 30.0)])) < 0.1  # back on the leg within 30 s
     assert s["phases"][0]["max_3d_err_m"] < 0.15
+
+
+def test_the_companion_says_once_when_an_estimate_sits_at_its_bound(tmp_path):
+    """Over MAVLink against the lockstep SITL with a plant 30 % heavier than the model: one STATUSTEXT
+    naming the axis, however long it stays there; the run's log column says it every tick."""
+    from companion.config import load_controller
+    from companion.core.autopilot import Autopilot
+    from companion.sim import load_dt_model
+    from tests.sitl_helpers import fly_lockstep
+
+    scen = tmp_path / "heavy.toml"
+    scen.write_text('name = "heavy"\n[disturbance]\nkind = "none"\n[plant]\nweight = 1.3\n')
+    hold = Mission("hold", (SetpointSpec("stay", (0.0, 0.0, 5.0), 0.3, 0.05, 0.1, 40.0, hold_s=math.inf),),
+                   (0.0, 0.0, 5.0), 0.0, 0.0)
+    ctrl = load_controller("nn2")
+    ap = Autopilot(load_dt_model("nn2", PARAMS), PARAMS, ctrl.nmpc, hold, ctrl.observer_gain, ctrl.observer_bound)
+    bounds = []
+    stop_after = 30.0
+
+    def before(comp):
+        if comp.ap.observer.at_bound:
+            bounds.append(comp.ap.observer.at_bound)
+        if bounds and len(bounds) > 20:
+            comp.stop()
+
+    comp, _, _ = fly_lockstep(ap, PARAMS, before_tick=before, scenario=str(scen), max_wall_s=stop_after)
+    texts = [e["text"] for e in comp.events if "at its bound" in e["text"]]
+    assert len(bounds) > 20 and all(b & 4 for b in bounds)
+    assert len(texts) == 1 and "Z (51.5)" in texts[0], texts
