@@ -10,7 +10,8 @@ scenario and seed on the model's own vehicle (the figures "as trained"):
 - fully actuated: every trajectory phase within 1.5x of the paper's inspection figure, every set-point
   phase within 1.5x of its transit figure (plants that are not the model included, against the figures
   as trained);
-- sway thruster failed: every trajectory phase within 2x of the paper's sway-fault inspection figure.
+- sway thruster failed: every trajectory phase within 2x of the paper's sway-fault inspection figure
+  (of the same seed; calm runs with the fault against the median over the seeds).
 
 Each figure is a phase's max 3D error after its first 20 s (``max_3d_err_m``); the whole-phase figure
 (``max_3d_err_whole_m``) is reported beside it.
@@ -88,6 +89,10 @@ def analyse(rows: list[dict[str, Any]]) -> dict[str, Any]:
         if v["velocity"] > 0:
             miss(r, "velocity box exceeded by > 1 % (ticks)", v["velocity"], 0)
         paper = ref.get((f["model"], scen, f.get("seed") if scen != "nominal" else None))
+        if paper is None and sway:  # calm with the sway fault: the sway-fault runs' figures, their median
+            others = [v for (m, sc, _), v in ref.items() if m == f["model"] and sc == "sway-fault"]
+            if others:
+                paper = {k: _median([o[k] for o in others if o.get(k) is not None]) for k in others[0]}
         for p in s["phases"]:
             share = p["not_converged"] / max(p["ticks"], 1)
             g["not_converged_share"] = max(g["not_converged_share"], share)
