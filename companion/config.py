@@ -170,8 +170,9 @@ def load_controller(model: str, path: str | Path | None = None, vehicle: Vehicle
 
     def pick(name: str, reader: str, *args: Any, **kw: Any) -> Any:
         sec = given if given.has(name) else per if per.has(name) else base
-        if sec is given:  # the file's key is marked read, so it is not reported unknown
-            (per if per.has(name) else base).raw(name, None)
+        for shadowed in (per, base):  # keys a table above replaces are still known keys, not misspellings
+            if shadowed is not sec and shadowed.has(name):
+                shadowed.raw(name, None)
         return getattr(sec, reader)(name, *args, **kw)
 
     fields = dict(

@@ -146,3 +146,15 @@ def test_the_sitl_flies_the_scenarios_plant():
         assert v.params is BASE  # the thrusters' full scale stays the vehicle file's
     finally:
         v.close()
+
+
+def test_a_models_table_may_override_any_nmpc_key(tmp_path):
+    """[models.NAME] replacing a key that [nmpc] has (nn1's velocity_margin) is no unknown key in [nmpc]."""
+    from companion.config import CONFIG_DIR
+
+    text = (CONFIG_DIR / "controller.toml").read_text().replace("[models.nn2]\n", "[models.nn2]\nr_setpoint = 2e-3\n")
+    path = tmp_path / "controller.toml"
+    path.write_text(text)
+    assert load_controller("nn2", path).nmpc.r_setpoint == 2e-3
+    assert load_controller("nn1", path).nmpc.r_setpoint == 1e-3
+    assert load_controller("nn1").nmpc.velocity_margin != load_controller("nn2").nmpc.velocity_margin

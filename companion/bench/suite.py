@@ -6,7 +6,8 @@ scenario and seed on the model's own vehicle (the figures "as trained"):
 
 - every run completes, with no input violation and the plant within 1 % of the speed box;
 - every phase: ticks not converged <= 5 %, SQP iterations median <= 3; on the survey legs heading
-  about 180 deg the tick median within 1.2x of the legs heading about 0 deg of the same run;
+  about 180 deg the tick median within 1.2x of the legs heading about 0 deg of the same run (fully
+  actuated runs: with the sway thruster failing at 300 s the legs differ by that);
 - fully actuated: every trajectory phase within 1.5x of the paper's inspection figure, every set-point
   phase within 1.5x of its transit figure (plants that are not the model included, against the figures
   as trained);
@@ -103,7 +104,7 @@ def analyse(rows: list[dict[str, Any]]) -> dict[str, Any]:
             if p["sqp_iterations_median"] > SQP_MEDIAN:
                 miss(r, f"phase {p['name']}: SQP iterations median", p["sqp_iterations_median"], SQP_MEDIAN)
             e = p["max_3d_err_m"]
-            if e is None or paper is None:
+            if e is None or paper is None or f["mission"] == "paper":  # the paper's own are the references
                 continue
             kind = "trajectory" if p["kind"] == "trajectory" else "setpoint"
             base = paper.get("inspection") if kind == "trajectory" else paper.get("transit")
@@ -117,7 +118,7 @@ def analyse(rows: list[dict[str, Any]]) -> dict[str, Any]:
                 miss(r, f"phase {p['name']} ({kind}): max 3D error / the paper's "
                         f"{'inspection' if kind == 'trajectory' else 'transit'}", ratio, factor)
         north, south = _legs(s, f["mission"])
-        if north and south:
+        if north and south and not sway:  # the heading's cost; with a fault at 300 s the legs differ by it
             ratio = _median([p["tick_ms_median"] for p in south]) / _median([p["tick_ms_median"] for p in north])
             tick_ratios.append(ratio)
             if ratio > TICK_RATIO:
