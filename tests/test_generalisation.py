@@ -61,6 +61,14 @@ def test_a_rollout_across_pi_follows_the_accurate_integration():
         errs[psi0] = float(np.abs(X - np.array(truth)).max())
         assert X[-1, 3] > math.pi + 1.0 if psi0 > 1 else True  # it did cross the wrap
     assert errs[math.pi - 0.3] < 0.05 and errs[math.pi - 0.3] < 1.5 * errs[0.0] + 1e-3, errs
+    # Continuous in the heading across pi: the paper's form, its psi input wrapped, jumps there by the
+    # network's error (1.3 cm of NN-1's rollout, 0.5 mm of NN-2's), which its linearisation never sees.
+    for name in ("nn1", "nn2"):
+        net = load_model(resolve_model_path(name)).model
+        below = np.array([0.0, 0.0, 5.0, math.pi - 1e-7, 0.6, 0.0, 0.0, 0.4])
+        above = below.copy()
+        above[3] = math.pi + 1e-7
+        assert float(np.abs(net.rollout(below, U) - net.rollout(above, U)).max()) < 1e-5, name
 
 
 def test_a_vertical_dive_keeps_its_heading():
