@@ -61,11 +61,11 @@ def run_companion(
     from companion.core.autopilot import Autopilot
     from companion.link.mavlink import parse_address
     from companion.runtime import Companion, load_companion_config
-    from companion.sim import controller_key, load_dt_model, observer_bound
+    from companion.sim import controller_key, load_dt_model_file, observer_bound
 
     params = load_vehicle()
-    dt_model = load_dt_model(model, params)
-    ctrl = load_controller(controller_key(model), input_delay_s=input_delay_s)
+    dt_model, model_file = load_dt_model_file(model, params)
+    ctrl = load_controller(controller_key(model, model_file), input_delay_s=input_delay_s)
     missions = {p.stem: load_mission(p) for p in sorted((CONFIG_DIR / "missions").glob("*.toml"))}
     chosen = mission if mission is not None else ("paper" if start else None)
     mis = load_mission(chosen) if chosen is not None else next(iter(missions.values()))
@@ -89,7 +89,7 @@ def run_companion(
     if can_interface or can_channel:
         cfg = replace(cfg, can=replace(cfg.can, interface=can_interface or cfg.can.interface,
                                        channel=can_channel or cfg.can.channel))
-    bound, capped = observer_bound(ctrl.observer_bound, model)
+    bound, capped = observer_bound(ctrl.observer_bound, model_file)
     ap = Autopilot(dt_model, params, ctrl.nmpc, mis, ctrl.observer_gain, bound)
     rows = CompactLog()
     writer = _LogWriter(log_path) if log_path else None

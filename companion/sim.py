@@ -21,7 +21,7 @@ from companion.core.autopilot import Autopilot
 from companion.core.dtmodel import RK4DTModel
 from companion.core.dynamics import Dynamics
 from companion.core.mission import Mission, phase_kind
-from companion.models_io import load_model, resolve_model_path
+from companion.models_io import ModelFile, load_model, resolve_model_path
 from sitl.faults import AXES, KINDS, ThrusterFault
 from sitl.mismatch import PlantSpec
 from sitl.plant import Plant
@@ -44,6 +44,12 @@ def load_dt_model(name: str, params):
 
     ``rk4`` alone is T = h = 1; ``rk4-T0.25`` is T = h = 0.25.
     """
+    return load_dt_model_file(name, params)[0]
+
+
+def load_dt_model_file(name: str, params) -> tuple[Any, ModelFile | None]:
+    """The model of :func:`load_dt_model` and its file (None for an RK4 model): read once, for the
+    controller table it names and the range it was trained over."""
     if name.startswith("rk4"):
         fields = dict(f[0:1] and (f[0], f[1:]) for f in name.split("-")[1:])
         try:
@@ -51,37 +57,38 @@ def load_dt_model(name: str, params):
             h = float(fields.get("h", T))
         except ValueError:
             raise ValueError(f"bad RK4 model name {name!r}: expected rk4-T<step>-h<substep>") from None
-        return RK4DTModel(Dynamics(params), T, h)
-    return load_model(resolve_model_path(name)).model
+        return RK4DTModel(Dynamics(params), T, h), None
+    mf = load_model(resolve_model_path(name))
+    return mf.model, mf
 
 
-def trained_disturbance_bound(name: str) -> np.ndarray | None:
-    """|d| per axis the network of model ``name`` was trained for (its combined input tau + d); None for
-    RK4 models (any input) and files that do not record it."""
-    if name.startswith("rk4"):
+def trained_disturbance_bound(mf: ModelFile | None) -> np.ndarray | None:
+    """|d| per axis the network of model file ``mf`` was trained for (its combined input tau + d); None
+    for RK4 models (any input) and files that do not record it."""
+    if mf is None:
         return None
-    ranges = load_model(resolve_model_path(name)).meta.get("ranges", {})
+    ranges = mf.meta.get("ranges", {})
     bound = ranges.get("disturbance_bound") if isinstance(ranges, dict) else None
     if not (isinstance(bound, list) and len(bound) == 4):
         return None
     return np.asarray(bound, dtype=float)
 
 
-def observer_bound(configured, model_name: str) -> tuple[np.ndarray, list[str]]:
-    """The observer's bound for model ``model_name``: the configured one, capped per axis where the
+def observer_bound(configured, mf: ModelFile | None) -> tuple[np.ndarray, list[str]]:
+    """The observer's bound for the model of file ``mf``: the configured one, capped per axis where the
     network was trained over less (an estimate beyond it would feed the network an input it never
     saw). Returns the bound and the axes capped (named, for the run's summary)."""
     bound = np.asarray(configured, dtype=float)
-    trained = trained_disturbance_bound(model_name)
+    trained = trained_disturbance_bound(mf)
     if trained is None:
         return bound, []
     capped = [name for name, b, tr in zip("XYZN", bound, trained) if b > tr + 1e-9]
     return np.minimum(bound, trained), capped
 
 
-def controller_key(name: str) -> str:
+def controller_key(name: str, mf: ModelFile | None = None) -> str:
     """The controller.toml table of model ``name``: its own name, or for a model file the name it records
-    (a file trained as nn1 and saved elsewhere flies with nn1's settings)."""
+    (a file trained as nn1 and saved elsewhere flies with nn1's settings). ``mf``: its file, when read."""
     stem = Path(name).stem
     if name.startswith("rk4") or not (name.endswith(".json") or Path(name).exists()):
         return stem
@@ -89,7 +96,7 @@ def controller_key(name: str) -> str:
 
     if stem in controller_tables():
         return stem
-    return load_model(resolve_model_path(name)).name
+    return (mf if mf is not None else load_model(resolve_model_path(name))).name
 
 
 @dataclass
@@ -152,12 +159,12 @@ def simulate(
     from companion.link.thrust import round_trip
 
     params = load_vehicle()
-    model = load_dt_model(model_name, params)
+    model, model_file = load_dt_model_file(model_name, params)
     overrides = dict(controller or {})
     for key, value in (("horizon", horizon), ("qp_backend", qp_backend)):
         if value is not None:
             overrides[key] = value
-    ctrl = load_controller(controller_key(model_name), overrides=overrides)
+    ctrl = load_controller(controller_key(model_name, model_file), overrides=overrides)
     scen = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     if plant is not None:
         scen = dataclasses.replace(scen, plant=plant)
@@ -176,7 +183,7 @@ def simulate(
     x0[3] = mis.start_yaw
     sim_plant = Plant(plant_params, scen.make_disturbance(), scen.faults, x0=x0)
     mpc = solver(model, params, ctrl.nmpc) if solver is not None else None
-    bound, capped = observer_bound(ctrl.observer_bound, model_name)
+    bound, capped = observer_bound(ctrl.observer_bound, model_file)
     ap = Autopilot(model, params, ctrl.nmpc, mis, ctrl.observer_gain, bound, mpc=mpc)
     failed_now: set[int] = set()
     T = model.T

@@ -411,17 +411,21 @@ def _looks_like_file(text: str, suffix: str) -> bool:
     return text.endswith(suffix) or "/" in text or os.sep in text
 
 
+def _named_file(text: str, spec_path: Path, folder: str) -> tuple[Path, str]:
+    """(the file, the argument simulate is given) of a name in config/FOLDER or a file beside the spec."""
+    if _looks_like_file(text, ".toml"):
+        file = _spec_relative(text, spec_path)
+        if not file.is_file():
+            raise ConfigError(str(file), "<file>", "file not found")
+        return file, display_path(file)
+    return resolve_named(folder, text), text
+
+
 def _mission(text: Any, spec_path: Path, sec: Section, key: str) -> MissionValue:
     if not isinstance(text, str) or not text:
         raise sec.error(key, f"expected a mission name or file, got {text!r}")
     try:
-        if _looks_like_file(text, ".toml"):
-            file = _spec_relative(text, spec_path)
-            if not file.is_file():
-                raise ConfigError(str(file), "<file>", "file not found")
-            arg = display_path(file)
-        else:
-            file, arg = resolve_named("missions", text), text
+        file, arg = _named_file(text, spec_path, "missions")
         mission = mission_from_mapping(read_toml(file), str(file))
     except ConfigError as exc:
         raise sec.error(key, str(exc)) from None
@@ -432,13 +436,7 @@ def _scenario(text: Any, spec_path: Path, sec: Section, key: str) -> ScenarioVal
     if not isinstance(text, str) or not text:
         raise sec.error(key, f"expected a scenario name or file, got {text!r}")
     try:
-        if _looks_like_file(text, ".toml"):
-            file = _spec_relative(text, spec_path)
-            if not file.is_file():
-                raise ConfigError(str(file), "<file>", "file not found")
-            arg = display_path(file)
-        else:
-            file, arg = resolve_named("scenarios", text), text
+        file, arg = _named_file(text, spec_path, "scenarios")
         # Read by the name simulate is given, so a [plant] vehicle resolves as it does there.
         scenario = load_scenario(arg)
         vehicle = None

@@ -210,7 +210,7 @@ class Autopilot:
             raise ValueError("the state predicted through the input delay is not finite")
         N, T = self.settings.horizon, self.model.T
         x_ref, accel, ref_now = runner.references(t_plan, N, T, float(x_plan[3]))
-        if not (np.all(np.isfinite(x_ref)) and np.all(np.isfinite(accel))):
+        if not (np.isfinite(x_ref).all() and np.isfinite(accel).all()):
             raise ValueError(f"phase {runner.spec.name!r}: its reference is not finite ahead of t = {t:g} s "
                              "(an expression out of its domain, e.g. sqrt of a negative number?)")
         # Feed-forward u_d: the thrust that makes the model follow the reference, less the disturbance.

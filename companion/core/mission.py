@@ -153,15 +153,11 @@ class MissionRunner:
         self._path_ended = False
         self._ahead = None
         spec = self.spec
-        if isinstance(spec, TrajectorySpec):
-            self.reference = TrajectoryReference(spec)
-        elif isinstance(spec, PathSpec):
-            self.reference = PathReference(spec, np.asarray(x[:3], dtype=float), float(x[3]))
-        elif isinstance(spec, StreamSpec):
+        if isinstance(spec, StreamSpec):
             spec.stream.seed(x[:3], float(x[3]))
             self.reference = spec.stream
         else:
-            self.reference = SetpointReference(spec, x[:3], float(x[3]), world_velocity(x))
+            self.reference = _reference(spec, np.asarray(x, dtype=float))
         ev = PhaseEvent("started", index, spec.name, t, item=_phase_item(spec))
         self.events.append(ev)
         return [ev, *self._marks(self.local_time(t), t)]
@@ -267,7 +263,7 @@ class MissionRunner:
 
         A phase whose end is fixed in time is followed by the next phase as it will begin there (built
         from the reference's end state, as :meth:`_begin` will build it from the vehicle's), and so on
-        while ends are fixed; after the last phase, its end state held at rest. A phase that ends on the
+        while ends are fixed; after the last phase, its end state brought to rest. A phase that ends on the
         vehicle's state (a set-point, a path's stop, a stream) holds its own end until it does. No phase
         is ever evaluated past its end.
         """
@@ -285,7 +281,7 @@ class MissionRunner:
                 if index >= len(self.mission.phases):
                     segs.append((begin, BrakeReference(state[:3], world_velocity(state), float(state[3]))))
                     break
-                ref = _provisional(self.mission.phases[index], state)
+                ref = _reference(self.mission.phases[index], state)
                 segs.append((begin, ref))
             self._ahead = segs
             self._begins = np.array([b for b, _ in segs])
@@ -358,12 +354,13 @@ class MissionRunner:
         return self._states(np.array([self.local_time(t)]), psi_branch)[0]
 
 
-def _provisional(spec: PhaseSpec, state: np.ndarray) -> Reference:
-    """Phase ``spec``'s reference as it will begin from ``state`` (the previous phase's end)."""
+def _reference(spec: PhaseSpec, state: np.ndarray) -> Reference:
+    """Phase ``spec``'s reference as it begins from ``state`` (8,): the vehicle's when the phase begins,
+    the previous phase's end on the horizon's timeline. A live stream's is unknown ahead: come to rest."""
     if isinstance(spec, TrajectorySpec):
         return TrajectoryReference(spec)
     if isinstance(spec, PathSpec):
         return PathReference(spec, state[:3], float(state[3]))
-    if isinstance(spec, StreamSpec):  # what a live stream will say is unknown: come to rest
+    if isinstance(spec, StreamSpec):
         return BrakeReference(state[:3], world_velocity(state), float(state[3]))
     return SetpointReference(spec, state[:3], float(state[3]), world_velocity(state))

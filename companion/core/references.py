@@ -231,7 +231,6 @@ class SmoothProfile:
             t += dur
             d += 0.5 * (va + vb) * dur
         self.duration = t
-        self._end = d
         self._n = len(pieces)
         if pieces:
             self._t0, self._d0, self._va, self._vb, self._dur = (np.array(c) for c in zip(*pieces))
