@@ -214,7 +214,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _cmd_gcs(args: argparse.Namespace) -> int:
     """A scriptable ground station: upload / download / clear / start a mission on the companion."""
-    from companion.link.gcs_client import GcsClient, GcsError, load_wpl, save_wpl
+    from companion.link.gcs_client import GcsClient, GcsError, load_mission_file, save_mission_file
     from companion.link.mavlink import resolve_signing_key
 
     def log(text: str) -> None:
@@ -222,7 +222,7 @@ def _cmd_gcs(args: argparse.Namespace) -> int:
             print(text, file=sys.stderr, flush=True)
 
     try:
-        items = load_wpl(args.file) if args.action == "upload" else None
+        items = load_mission_file(args.file) if args.action == "upload" else None
         key = resolve_signing_key(args.signing_key, args.signing_passphrase_env)
         with GcsClient(listen=args.listen, connect=args.connect, log=log, signing_key=key) as gcs:
             sysid, compid = gcs.connect(args.timeout)
@@ -233,7 +233,7 @@ def _cmd_gcs(args: argparse.Namespace) -> int:
             elif args.action == "download":
                 got = gcs.download()
                 if args.file:
-                    save_wpl(got, args.file)
+                    save_mission_file(got, args.file)
                     print(f"downloaded {len(got)} items to {args.file}")
                 else:
                     for it in got:
@@ -408,7 +408,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("gcs", help="a scriptable ground station: upload/download/clear/start a mission")
     p.add_argument("action", choices=["upload", "download", "clear", "start"])
-    p.add_argument("file", nargs="?", help="QGC WPL 110 file (upload: required; download: optional)")
+    p.add_argument("file", nargs="?", help="QGC WPL 110 or QGroundControl .plan file (upload: required, told "
+                   "apart by content; download: optional, written as a .plan when its name ends in .plan)")
     p.add_argument("--listen", default="127.0.0.1:14550",
                    help="wait for the companion here (udpin, default 127.0.0.1:14550, where it sends)")
     p.add_argument("--connect", help="or talk to the companion's ground-station link at HOST:PORT (udpout)")

@@ -3,7 +3,9 @@
 It listens where a ground station listens (``udpin``, 127.0.0.1:14550 by default, which the companion
 sends to) or talks to a given address (``udpout``), waits for the companion's autopilot heartbeat and
 then uploads, downloads, clears or starts a mission, with the protocol's timeouts and retries.
-Mission files are QGC WPL 110, read and written with pymavlink's ``mavwp``.
+Mission files are QGC WPL 110 (read with pymavlink's ``mavwp``) or QGroundControl's ``.plan`` JSON
+(:mod:`companion.link.qgc_plan`): :func:`load_mission_file` tells them apart by content (a first line
+``QGC WPL 110``, or a JSON object), :func:`save_mission_file` by suffix (``.plan`` or not).
 """
 
 from __future__ import annotations
@@ -48,6 +50,42 @@ def load_wpl(path: str | Path) -> list[MissionItem]:
     except Exception as exc:  # noqa: BLE001 - mavwp raises bare Exceptions on bad lines
         raise GcsError(f"{path}: not a QGC WPL 110 file: {exc}") from None
     return [item_from_float(loader.wp(i)) for i in range(loader.count())]
+
+
+def load_mission_file(path: str | Path) -> list[MissionItem]:
+    """A QGC WPL 110 file or a QGroundControl .plan, told apart by content, not by suffix."""
+    from companion.link.qgc_plan import PlanFileError, is_plan_text, parse_plan
+
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise GcsError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise GcsError(f"{path}: cannot be read: {exc}") from None
+    first = text.lstrip().split("\n", 1)[0].strip()
+    if first.startswith("QGC WPL"):
+        return load_wpl(path)
+    if is_plan_text(text):
+        try:
+            return parse_plan(text, str(path))
+        except PlanFileError as exc:
+            raise GcsError(str(exc)) from None
+    raise GcsError(f"{path}: neither a QGC WPL 110 file (first line 'QGC WPL 110') nor a QGroundControl "
+                   f".plan (JSON); the first line is {first[:40]!r}")
+
+
+def save_mission_file(items: list[MissionItem], path: str | Path) -> None:
+    """A .plan when the suffix is .plan (NaN as null), else QGC WPL 110."""
+    if Path(path).suffix.lower() == ".plan":
+        from companion.link.qgc_plan import PlanFileError, save_plan
+
+        try:
+            save_plan(items, path)
+        except PlanFileError as exc:
+            raise GcsError(f"{path}: {exc}") from None
+    else:
+        save_wpl(items, path)
 
 
 def save_wpl(items: list[MissionItem], path: str | Path) -> None:
