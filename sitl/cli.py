@@ -53,6 +53,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             raise ValueError("--link-seed must be in [0, 16777215]")
         if not args.lockstep_wait_s > 0:
             raise ValueError("--lockstep-wait-s must be positive")
+        if not (np.isfinite(args.hull_height) and args.hull_height > 0):
+            raise ValueError("--hull-height must be a positive number of metres")
         outages = tuple(_outage(text) for text in args.link_outage_at)
     except (ConfigError, ValueError) as exc:
         print(f"sitl: {exc}", file=sys.stderr)
@@ -67,7 +69,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                        speedup=args.speedup, initial=initial, log_path=args.log, gcs_sysid=gcs,
                        signing_key=signing_key, link_loss=args.link_loss, link_dup=args.link_dup,
                        link_reorder=args.link_reorder, link_latency_ms=args.link_latency_ms,
-                       link_seed=args.link_seed, link_outages=outages, lockstep_wait_s=args.lockstep_wait_s)
+                       link_seed=args.link_seed, link_outages=outages, lockstep_wait_s=args.lockstep_wait_s,
+                       hull_height=args.hull_height)
     try:
         vehicle = SitlVehicle(params, scenario, opts, can=can)
     except OSError as exc:
@@ -104,6 +107,8 @@ def _outage(text: str) -> tuple[float, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from sitl.plant import HULL_HEIGHT_M
+
     ap = argparse.ArgumentParser(prog="sitl", description="Simulated AUV (ArduSub-like) over MAVLink 2 / UDP")
     sub = ap.add_subparsers(dest="cmd", required=True)
     run = sub.add_parser("run", help="serve a simulated vehicle")
@@ -124,6 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--mission", default=None, help="start where this mission starts")
     run.add_argument("--initial", default=None, help="initial x,y,z,psi [m, m, m, rad]")
     run.add_argument("--log", default=None, help="CSV of every plant step (the truth)")
+    run.add_argument("--hull-height", type=float, default=HULL_HEIGHT_M, metavar="M",
+                     help=f"the hull's height [m] (default {HULL_HEIGHT_M:g}): z is the depth of its top, and "
+                          "buoyancy, thrust and damping fall to 0 as it leaves the water (-M < z < 0)")
     run.add_argument("--until", type=float, default=None, help="stop at this vehicle time [s]")
     run.add_argument("--can-interface", default=None,
                      help="also take thrust from DroneCAN on this python-can interface")

@@ -51,7 +51,7 @@ from companion.link.mavlink import Address, Endpoint, Received, mav
 from companion.link.params import ParamServer, ParamSpec, ParamTable
 from sitl.faults import KINDS, ThrusterFault
 from sitl.link_faults import FaultyEndpoint, LinkFaults
-from sitl.plant import Plant
+from sitl.plant import HULL_HEIGHT_M, Plant
 from sitl.scenario import Scenario
 
 #: ArduSub's flight modes (custom_mode numbers).
@@ -115,6 +115,8 @@ class SitlOptions:
     link_outages: scheduled outages, (start, duration) in seconds of vehicle time: nothing in or out.
     lockstep_wait_s: in lockstep, a sample left unanswered this long [s, wall] is passed with the last
         demand (once the controller has answered at all).
+    hull_height: the plant's hull height [m] (z is the depth of its top; sitl/plant.py): its buoyancy,
+        thrust and damping fall to 0 as it leaves the water over -hull_height < z < 0.
     """
 
     bind: Address = ("127.0.0.1", 14560)
@@ -138,6 +140,7 @@ class SitlOptions:
     link_seed: int = 0
     link_outages: tuple[tuple[float, float], ...] = ()
     lockstep_wait_s: float = 0.5
+    hull_height: float = HULL_HEIGHT_M
 
 
 class SitlVehicle:
@@ -150,7 +153,8 @@ class SitlVehicle:
         self.full_scale = params.full_scale_array
         x0 = np.zeros(8) if options.initial is None else np.asarray(options.initial, dtype=float)
         # The hull may differ from the vehicle file (the scenario's [plant]); the thrusters do not.
-        self.plant = Plant(scenario.plant.apply(params), scenario.make_disturbance(), scenario.faults, x0=x0)
+        self.plant = Plant(scenario.plant.apply(params), scenario.make_disturbance(), scenario.faults, x0=x0,
+                           hull_height=options.hull_height)
         self.outage_until_us = -1
         self._outage_from_now: float | None = None
         self.t_us = 0
