@@ -185,6 +185,7 @@ class GcsClient:
         self.ep.send(count_msg)
         tries = 0
         sent = set()
+        texts_before = len(self.texts)
         while True:
             msg = self._wait(lambda m: m.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK")
                              and m.target_system == self.ep.system_id, self.timeout_s)
@@ -198,7 +199,9 @@ class GcsClient:
             tries = 0
             if msg.get_type() == "MISSION_ACK":
                 if msg.type != mav.MAV_MISSION_ACCEPTED:
-                    why = self.texts[-1] if self.texts else ""
+                    if len(self.texts) == texts_before:  # the reason can follow the NACK (a failed save)
+                        self._wait(lambda m: m.get_type() == "STATUSTEXT" and len(self.texts) > texts_before, 0.5)
+                    why = self.texts[-1] if len(self.texts) > texts_before else ""
                     raise GcsError(f"upload refused: {mission_result_name(msg.type)} {why}".strip())
                 self.log(f"uploaded {len(items)} items")
                 return
