@@ -310,6 +310,7 @@ class Qgc:
             if m is not None and m.get_type() == "HEARTBEAT" and m.type != mav.MAV_TYPE_GCS \
                     and m.autopilot != mav.MAV_AUTOPILOT_INVALID and m.system_status != mav.MAV_STATE_BOOT:
                 self.vehicle = m.get_srcSystem()
+                self.heartbeat = m
                 return self.vehicle
         raise AssertionError("no autopilot heartbeat")
 
@@ -421,6 +422,8 @@ def test_qgc_upload_sequence_read_back_bit_for_bit_and_flown(vehicle):
     qgc = Qgc(vehicle.gcs_port)
     try:
         assert qgc.wait_vehicle() == 1
+        # QGC picks its ArduPilot plugin, which sends home as item 0, only for this autopilot type
+        assert qgc.heartbeat.autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA, qgc.heartbeat
         result, sent = qgc.write(items)
         if result != mav.MAV_MISSION_ACCEPTED:
             qgc._wait(lambda m: False, 1.0)  # the companion's reason may follow its NACK
