@@ -27,8 +27,9 @@ The replay follows QGroundControl's sources (mavlink/qgroundcontrol, src/Mission
   and component 190 (MAV_COMP_ID_MISSIONPLANNER).
 
 The mission is then flown as MAVProxy's test flies it (DO_SET_MODE AUTO with the custom-mode flag, then
-ARM_DISARM 1, both COMMAND_LONG), not with QGC's "start mission" slider (for ArduPilot multirotors:
-GUIDED, arm, MISSION_START).
+ARM_DISARM 1, both COMMAND_LONG), not with QGC's "start mission" slider (APMFirmwarePlugin.cc
+``startMission``: for a vehicle on the ground and disarmed, GUIDED and arm first, then for anything but
+a fixed wing MISSION_START).
 """
 
 from __future__ import annotations
