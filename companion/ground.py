@@ -40,7 +40,7 @@ from companion.core.plan import (
     check_point,
     geodetic_to_ned,
 )
-from companion.link import mavlink
+from companion.link import commands, mavlink
 from companion.link.mavlink import Address, Endpoint, Received, mav
 from companion.link.missions import MissionServer
 from companion.link.params import ParamServer
@@ -67,15 +67,16 @@ YAW_IGNORE = 1 << 10
 YAW_RATE_IGNORE = 1 << 11
 LOCAL_OFFSET_NED = 7
 
+#: A sender not in allowed_system_ids is told so at most this often [s].
+STRANGER_REPORT_S = 60.0
 #: Refused (unsigned, badly signed, replayed) messages are reported at most this often [s].
 REFUSAL_REPORT_S = 5.0
 REFUSAL_WORDS = {"unsigned": "unsigned", "bad_signature": "badly signed", "replay": "replayed"}
 
-#: The parameter (index into param1..4) each command we act on reads.
-COMMAND_PARAM = {mav.MAV_CMD_COMPONENT_ARM_DISARM: 0, mav.MAV_CMD_DO_SET_MODE: 1, mav.MAV_CMD_MISSION_START: 0,
-                 mav.MAV_CMD_DO_SET_MISSION_CURRENT: 0, mav.MAV_CMD_REQUEST_MESSAGE: 0}
-
+#: What AUTOPILOT_VERSION declares. PARAM_ENCODE_C_CAST: integer parameters travel as their value cast
+#: to float32 (ArduPilot's encoding, which MAVSDK, QGroundControl and MAVProxy decode for ArduPilot).
 CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
                 | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
                 | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT)
@@ -90,7 +91,7 @@ class GcsConfig:
     peers: tuple[Address, ...] = (("127.0.0.1", 14550),)
     system_id: int | None = None  # None: the vehicle's system id
     component_id: int = 1
-    allowed_system_ids: tuple[int, ...] = (255,)
+    allowed_system_ids: tuple[int, ...] = (255, 245)  # QGroundControl and MAVProxy 255, MAVSDK 245
     relay_rate_hz: float = 10.0
     max_items: int = 500
 
@@ -171,6 +172,7 @@ class GroundCounters:
     setup_signing_refused: int = 0
     key_changes: int = 0
     timesync: int = 0  # TIMESYNC requests answered
+    strangers_told: int = 0  # STATUSTEXTs to senders not in allowed_system_ids
 
 
 class GroundLink:
@@ -192,6 +194,7 @@ class GroundLink:
         self._relay_period = 1.0 / cfg.relay_rate_hz if cfg.relay_rate_hz > 0 else math.inf
         self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="gcs-cmd")
         self._gcs_seen: dict[tuple[int, int], float] = {}
+        self._strangers: dict[tuple[int, int], float] = {}  # sender -> when it was last told
         # (kind, system, component) -> {message id: count} since the last report
         self._refused: dict[tuple[str, int, int], dict[int, int]] = {}
         self._refused_reported = -math.inf
@@ -220,7 +223,7 @@ class GroundLink:
             status = mav.MAV_STATE_CRITICAL
         else:
             status = mav.MAV_STATE_ACTIVE if comp.vehicle_armed else mav.MAV_STATE_STANDBY
-        self.ep.send(self.ep.encoder.heartbeat_encode(mav.MAV_TYPE_SUBMARINE, mav.MAV_AUTOPILOT_GENERIC,
+        self.ep.send(self.ep.encoder.heartbeat_encode(mav.MAV_TYPE_SUBMARINE, mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                                       base, mode, status))
 
     def relay(self, rx: Received) -> None:
@@ -328,6 +331,7 @@ class GroundLink:
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if src[0] not in self.cfg.allowed_system_ids:
             self.counters.ignored_sender += 1
+            self._tell_stranger(src, rx)
             return
         kind = msg.get_type()
         if kind == "HEARTBEAT":
@@ -343,9 +347,13 @@ class GroundLink:
                 self.on_command(rx)
         elif kind == "SET_MODE":
             if msg.target_system == self.ep.system_id:
-                result, why = self.comp.request_mode(int(msg.custom_mode))
+                parsed = commands.check_mode(msg.base_mode, msg.custom_mode, 0, MODE_NAMES)
+                if isinstance(parsed, commands.Refusal):
+                    result, why = parsed.result, parsed.text
+                else:
+                    result, why = self.comp.request_mode(parsed.value)
                 if why:
-                    self.comp.statustext(why, mav.MAV_SEVERITY_WARNING)
+                    self.comp.statustext_limited(why, mav.MAV_SEVERITY_WARNING)
                 # answered as ArduPilot does: COMMAND_ACK with the message's id as the command
                 self.ep.send(self.ep.encoder.command_ack_encode(mav.MAVLINK_MSG_ID_SET_MODE, result, 0, 0,
                                                                 msg.get_srcSystem(), msg.get_srcComponent()),
@@ -364,6 +372,23 @@ class GroundLink:
             # tc1 = our clock [ns], the vehicle's, on which our messages are stamped; ts1 echoed.
             self.counters.timesync += 1
             self.ep.send(self.ep.encoder.timesync_encode(self.comp.vehicle_clock_ns(), msg.ts1), rx.addr)
+
+    def _tell_stranger(self, src: tuple[int, int], rx: Received) -> None:
+        """A sender not in allowed_system_ids is told why nothing it sends is answered: one STATUSTEXT
+        to its address per STRANGER_REPORT_S (a vehicle component with our system id is not told)."""
+        if src[0] == self.ep.system_id:
+            return
+        now = time.monotonic()
+        if now - self._strangers.get(src, -math.inf) < STRANGER_REPORT_S:
+            return
+        self._strangers[src] = now
+        self.counters.strangers_told += 1
+        allowed = ", ".join(map(str, self.cfg.allowed_system_ids))
+        text = (f"system {src[0]}/{src[1]} ignored: not an allowed ground station ({allowed}); "
+                f"set [gcs] allowed_system_ids")
+        self.comp._note(text)
+        for msg in mavlink.statustext_chunks(self.ep, text, mav.MAV_SEVERITY_WARNING):
+            self.ep.send(msg, rx.addr)
 
     def ftp_nak(self, rx: Received) -> None:
         """We serve no files: NAK any MAVLink FTP request at once, so that a ground station that tries
@@ -389,50 +414,55 @@ class GroundLink:
                                                         msg.get_srcComponent()), rx.addr)
 
     def on_command(self, rx: Received) -> None:
+        """COMMAND_LONG / COMMAND_INT: each parameter read to its meaning (companion.link.commands)."""
         msg = rx.msg
         cmd = int(msg.command)
         self.counters.commands += 1
-        p = [msg.param1, msg.param2, msg.param3, msg.param4]
+        if msg.get_type() == "COMMAND_INT":
+            p = [msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z]
+        else:
+            p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
         comp = self.comp
-        used = COMMAND_PARAM.get(cmd)  # the parameter the command reads must be a number (NaN would disarm)
-        if used is not None and not (math.isfinite(p[used]) and abs(p[used]) < 2**31):
-            comp.statustext_limited(f"command {cmd} refused: param{used + 1} {p[used]!r} is not a valid number",
-                                    mav.MAV_SEVERITY_WARNING)
-            self._ack(rx, mav.MAV_RESULT_DENIED)
+        parsed = commands.parse_command(cmd, p, MODE_NAMES)
+        if isinstance(parsed, commands.Refusal):
+            if parsed.text:
+                comp.statustext_limited(parsed.text, mav.MAV_SEVERITY_WARNING)
+            self._ack(rx, parsed.result)
             return
-        if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
-            arm = p[0] > 0.5
+        if parsed.kind in ("arm", "disarm"):
+            arm = parsed.kind == "arm"
 
             def run() -> None:
                 try:
-                    result = comp.gcs_arm(arm)
+                    result = comp.gcs_arm(arm, force=parsed.force)
                 except Exception as exc:  # noqa: BLE001
                     comp._note(f"arming: {exc!r}")
                     result = mav.MAV_RESULT_FAILED
                 self._ack(rx, result)
             self._worker.submit(run)
-        elif cmd == mav.MAV_CMD_DO_SET_MODE:
-            result, why = comp.request_mode(int(p[1]))
+        elif parsed.kind == "mode":
+            result, why = comp.request_mode(parsed.value)
             if why:
                 comp.statustext(why, mav.MAV_SEVERITY_WARNING)
             self._ack(rx, result)
-        elif cmd == mav.MAV_CMD_MISSION_START:
-            result, why = comp.request_mission_start(int(p[0]) if p[0] >= 1 else 1)
+        elif parsed.kind == "mission_start":
+            result, why = comp.request_mission_start(parsed.value)
             if why:
                 comp.statustext(why, mav.MAV_SEVERITY_WARNING)
             self._ack(rx, result)
-        elif cmd == mav.MAV_CMD_DO_SET_MISSION_CURRENT:
-            why = self.missions.set_current(int(p[0]))
+        elif parsed.kind == "set_current":
+            seq = self.missions.current if parsed.value == -1 else parsed.value
+            why = self.missions.set_current(seq)
+            if why is None and parsed.reset:
+                comp.reset_mission_state()
             if why:
                 comp.statustext(f"set current refused: {why}", mav.MAV_SEVERITY_WARNING)
             self._ack(rx, mav.MAV_RESULT_ACCEPTED if why is None else mav.MAV_RESULT_DENIED)
-        elif cmd == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+        elif parsed.kind == "capabilities":
             self._ack(rx, mav.MAV_RESULT_ACCEPTED)
             self.autopilot_version(rx.addr)
-        elif cmd == mav.MAV_CMD_REQUEST_MESSAGE:
-            self._ack(rx, self.request_message(int(p[0]), rx.addr))
-        else:
-            self._ack(rx, mav.MAV_RESULT_UNSUPPORTED)
+        elif parsed.kind == "request_message":
+            self._ack(rx, self.request_message(parsed.value, rx.addr))
 
     def request_message(self, msg_id: int, to: Address) -> int:
         comp = self.comp

@@ -49,6 +49,7 @@ def run_companion(
     signing_passphrase_env: str | None = None,
     sign_vehicle_link: bool | None = None,
     input_delay_s: float | None = None,
+    vehicle_timeout_s: float = 10.0,
 ) -> dict[str, Any]:
     """Fly ``mission`` with ``model`` against the vehicle; returns the run's summary.
 
@@ -124,7 +125,7 @@ def run_companion(
         if threading.current_thread() is threading.main_thread() else {}
     wall0 = time.monotonic()
     try:
-        completed = comp.run(start=start, max_wall_s=max_wall_s)
+        completed = comp.run(start=start, max_wall_s=max_wall_s, vehicle_timeout_s=vehicle_timeout_s)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -141,6 +142,7 @@ def run_companion(
         link={"rx_messages": comp.ep.stats.rx_messages, "rx_bad": comp.ep.stats.rx_bad,
               "tx_messages": comp.ep.stats.tx_messages, "round_trip_s": comp.round_trip.summary()},
         events=[e["text"] for e in comp.events],
+        exit_reason=comp.exit_reason,
         tlog=tlog_path,
         gcs=vars(comp.gcs.counters) if comp.gcs is not None else None,
         torch_imported="torch" in sys.modules,

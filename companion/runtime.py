@@ -27,7 +27,7 @@ import sys
 import threading
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -52,9 +52,10 @@ from companion.ground import (
     GroundLink,
     position_target_message,
 )
-from companion.link import mavlink
+from companion.link import commands, mavlink
 from companion.link.can import CanSettings
 from companion.link.mavlink import Address, Endpoint, Received, mav, parse_address
+from companion.link.missions import item_from_json, item_to_json
 from companion.link.output import OUTPUTS, Output, make_output
 from companion.link.telemetry import phase_event_text, tick_record
 from companion.link.timesync import RoundTrip
@@ -253,6 +254,14 @@ RESTART_JUMP_S = 2.0
 RESTART_NEAR_ZERO_S = 30.0
 #: Timed messages in a row from the new base that confirm a restart (one odd message is not one).
 RESTART_CONFIRM = 3
+#: ... and whose clock spans at least this long [s] of its own time, with a disarmed heartbeat since.
+RESTART_EVIDENCE_S = 1.0
+#: A change of the armed state in the vehicle's heartbeats is believed after this many in a row, over
+#: at least this long [s] (its heartbeat is 1 Hz).
+#: ... the disarmed heartbeat may come this long [s] before the new clock's first message.
+RESTART_HEARTBEAT_LEAD_S = 2.0
+ARMED_PERSIST = 2
+ARMED_PERSIST_S = 0.8
 #: The input-delay hint (measured round trip + solve against NMPC_DELAY) at most this often [s].
 DELAY_HINT_PERIOD_S = 60.0
 #: Consecutive ticks without a usable solve before the QP backend is swapped, then before safe mode.
@@ -322,7 +331,10 @@ class Companion:
         self.vehicle_heartbeat: float | None = None
         self.vehicle_seen: float | None = None
         self.vehicle_armed = False
+        self._armed_seen = False
+        self._armed_candidate: tuple[bool, float, int] | None = None  # (armed, first wall, heartbeats)
         self.vehicle_mode: int | None = None
+        self.exit_reason: str | None = None  # why a --start run ended without completing
         self.origin: Origin | None = None
         self._failed_reported: frozenset[int] = frozenset()
         self._threads: list[threading.Thread] = []
@@ -339,6 +351,8 @@ class Companion:
         self._vehicle_clock = -math.inf  # the latest time any of the vehicle's timed messages carried
         self._vehicle_clock_wall = 0.0
         self._restart_candidate: tuple[float, float, float, int] | None = None  # (first t, last t, wall, n)
+        self._restart_wall0 = 0.0  # when the candidate began (wall)
+        self._disarmed_heartbeat = -math.inf  # when the vehicle's last disarmed heartbeat arrived (wall)
         host, port = cfg.vehicle_address
         try:
             self._vehicle_addr = (socket.gethostbyname(host), port)
@@ -358,6 +372,7 @@ class Companion:
         self._stream = None  # the active TrajectoryStream in GUIDED, with its phase start
         self._stream_t0 = 0.0
         self._stream_last_t = -math.inf
+        self._stream_last_wall = -math.inf
         self._limited: dict[str, float] = {}
         self._item_offset = 0  # a config mission resumed at a phase: its phases count from there
         self.config_missions = dict(sorted((missions or {}).items()))
@@ -404,7 +419,7 @@ class Companion:
         if self.gcs is None or not isinstance(saved, dict):
             return
         try:
-            items = [MissionItem(**it) for it in saved["items"]]
+            items = [item_from_json(it) for it in saved["items"]]
             current = int(saved.get("current", 0))
         except (KeyError, TypeError, ValueError) as exc:
             self._note(f"saved mission not loaded: {exc}")
@@ -415,7 +430,7 @@ class Companion:
     def _save_mission(self, items: list[MissionItem], current: int) -> None:
         path = self._state_path("mission.json")
         if path is not None:
-            atomic_write_json(path, {"items": [asdict(it) for it in items], "current": current})
+            atomic_write_json(path, {"items": [item_to_json(it) for it in items], "current": current})
 
     def _save_flight(self) -> None:
         """What we were doing (mode, whether flying, the item in progress), for a restart to resume."""
@@ -518,7 +533,10 @@ class Companion:
             self.gcs.relay(rx)
         if kind == "HEARTBEAT":
             self.vehicle_heartbeat = rx.rx_time
-            self.vehicle_armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+            armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+            if not armed:
+                self._disarmed_heartbeat = rx.rx_time  # a restarted autopilot boots disarmed
+            self._heartbeat_armed(armed, rx.rx_time)
             self.vehicle_mode = int(msg.custom_mode)
         elif kind == "COMMAND_ACK":
             with self._ack_cv:
@@ -571,6 +589,36 @@ class Companion:
                 self.counters.samples += 1
             self._new_state.set()
 
+    def _heartbeat_armed(self, armed: bool, wall: float) -> None:
+        """The armed state the vehicle's heartbeats report, believed when it persists: ARMED_PERSIST
+        heartbeats in a row over ARMED_PERSIST_S agree, so a forged heartbeat between genuine ones flips
+        nothing. The first heartbeat is believed at once; our own arm/disarm on the vehicle's ACK."""
+        if not self._armed_seen:
+            self._armed_seen = True
+            self.vehicle_armed = armed
+            return
+        cand = self._armed_candidate
+        if armed == self.vehicle_armed:
+            self._armed_candidate = None
+            return
+        if cand is None or cand[0] != armed:
+            self._armed_candidate = (armed, wall, 1)
+            return
+        cand = (armed, cand[1], cand[2] + 1)
+        self._armed_candidate = cand
+        if cand[2] >= ARMED_PERSIST and wall - cand[1] >= ARMED_PERSIST_S:
+            self._armed_candidate = None
+            self.vehicle_armed = armed
+            if not armed:
+                self.statustext("the vehicle disarmed itself", mav.MAV_SEVERITY_WARNING)
+                if self.exit_on_complete and not self.finished:
+                    self.exit_reason = "the vehicle disarmed itself: the mission cannot complete"
+
+    def _set_armed(self, armed: bool) -> None:
+        """The armed state as the vehicle acknowledged it (ARM_DISARM ACCEPTED)."""
+        self.vehicle_armed = armed
+        self._armed_candidate = None
+
     def _plausible_ahead_s(self, last_t: float, last_wall: float, now_wall: float) -> float:
         """How far past ``last_t`` the vehicle's clock can be by now (a generous bound)."""
         return max(10.0, 10.0 * self.T) + 2.0 * max(1.0, self._rate) * max(0.0, now_wall - last_wall)
@@ -584,9 +632,17 @@ class Companion:
             cand = self._restart_candidate
             if cand is None or t < cand[1] - 1e-6 or t > cand[1] + self._plausible_ahead_s(cand[1], cand[2], wall):
                 self._restart_candidate = (t, t, wall, 1)
+                self._restart_wall0 = wall
             else:
                 self._restart_candidate = (cand[0], t, wall, cand[3] + 1)
-            if self._restart_candidate[3] >= RESTART_CONFIRM:
+            first, last, _, n = self._restart_candidate
+            # Evidence, not three datagrams: the new clock goes on for RESTART_EVIDENCE_S of its own time,
+            # no faster than twice the observed rate, with no message on the old clock in between (one
+            # resets the candidate, below), and a disarmed heartbeat arrived since it began.
+            span_ok = last - first >= RESTART_EVIDENCE_S and \
+                wall - self._restart_wall0 >= (last - first) / (2.0 * max(1.0, self._rate))
+            disarmed = self._disarmed_heartbeat >= self._restart_wall0 - RESTART_HEARTBEAT_LEAD_S
+            if n >= RESTART_CONFIRM and span_ok and disarmed:
                 self._restart_candidate = None
                 self._vehicle_clock, self._vehicle_clock_wall = t, wall
                 self._vehicle_restarted(t)
@@ -635,6 +691,8 @@ class Companion:
                         f"the mission", mav.MAV_SEVERITY_CRITICAL)
         if self.mode != MODE_MANUAL:
             self._set_mode(MODE_MANUAL, None)
+        if self.exit_on_complete and not self.finished:
+            self.exit_reason = "the vehicle restarted (disarmed): the --start mission cannot resume"
         threading.Thread(target=self.request_streams, name="restreams", daemon=True).start()
 
     def _flag_bad(self, why: str) -> None:
@@ -702,16 +760,16 @@ class Companion:
         if self.gcs is not None:  # the local frame's geodetic origin, for global mission items
             self.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, retries=1)
 
-    def arm_and_manual(self) -> bool:
+    def arm_and_manual(self, force: bool = False) -> bool:
         res = self.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MANUAL_MODE)
         if res != mav.MAV_RESULT_ACCEPTED:
             self.statustext(f"set MANUAL mode failed ({res})", mav.MAV_SEVERITY_ERROR)
             return False
-        res = self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        res = self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, commands.FORCE_ARM if force else 0)
         if res != mav.MAV_RESULT_ACCEPTED:
             self.statustext(f"arming failed ({res})", mav.MAV_SEVERITY_ERROR)
             return False
-        self.vehicle_armed = True
+        self._set_armed(True)
         return True
 
     def _send(self, tau: np.ndarray) -> None:
@@ -758,8 +816,8 @@ class Companion:
 
     def request_mode(self, mode: int) -> tuple[int, str]:
         if mode not in MODE_NAMES:
-            names = ", ".join(f"{n} ({m})" for m, n in MODE_NAMES.items())
-            return mav.MAV_RESULT_UNSUPPORTED, f"mode {mode} not supported: {names}"
+            names = ", ".join(f"{n} {m}" for m, n in MODE_NAMES.items())
+            return mav.MAV_RESULT_FAILED, f"No such mode {mode}: {names}"
         mission = None
         if mode == MODE_AUTO:
             first = self.gcs.missions.current if self.gcs is not None and self.gcs.missions.current >= 1 else 1
@@ -795,17 +853,21 @@ class Companion:
             self._save_mission(self.gcs.missions.items, seq)
         return None
 
-    def gcs_arm(self, arm: bool) -> int:
+    def gcs_arm(self, arm: bool, force: bool = False) -> int:
+        """ARM_DISARM from the ground station (param1 exactly 1 or 0, read by companion.link.commands);
+        ``force`` passes ArduPilot's force value on to the vehicle."""
         if arm:
             if self.vehicle_seen is None:
                 return mav.MAV_RESULT_TEMPORARILY_REJECTED
-            ok = self.arm_and_manual()
+            ok = self.arm_and_manual(force=force)
             if ok:
                 self._queue(lambda sample: self.ap.resume(neutral=True))  # disarmed: nothing acted
             return mav.MAV_RESULT_ACCEPTED if ok else mav.MAV_RESULT_FAILED
-        res = self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+        res = self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, commands.FORCE_DISARM if force else 0)
         if res == mav.MAV_RESULT_ACCEPTED:
-            self.vehicle_armed = False
+            self._set_armed(False)
+            if self.exit_on_complete and not self.finished:
+                self.exit_reason = "disarmed by the ground station: the mission cannot complete"
             self._has_plan = self._has_plan and self.mode != MODE_MANUAL
             path = self._state_path("flight.json")
             if path is not None:  # disarmed by the operator: nothing to resume after a restart
@@ -813,6 +875,12 @@ class Companion:
                                          "current": self.gcs.missions.current if self.gcs else 0,
                                          "mission_file": self.tunables.mission_file})
         return mav.MAV_RESULT_FAILED if res is None else res
+
+    def reset_mission_state(self) -> None:
+        """DO_SET_MISSION_CURRENT with reset: a completed mission is ready to fly again."""
+        if self.mission_state == mav.MISSION_STATE_COMPLETE:
+            self.mission_state = mav.MISSION_STATE_NOT_STARTED
+        self.send_mission_current()
 
     def check_item(self, item: MissionItem) -> None:
         check_item(item, self.tunables.limits, self.ap.params, self.origin)
@@ -840,11 +908,15 @@ class Companion:
         if self.gcs is None:
             return
         ms = self.gcs.missions
+        auto = self.mode == MODE_AUTO
         if self.tunables.mission_file == 0 and not ms.items:
             state = mav.MISSION_STATE_NO_MISSION
         else:
             state = self.mission_state or mav.MISSION_STATE_NOT_STARTED
-        ms.send_current(state)
+            if state == mav.MISSION_STATE_ACTIVE and not auto:
+                state = mav.MISSION_STATE_PAUSED  # started, then left AUTO: AUTO goes on from the current item
+        # mission_mode: 1 in mission mode (AUTO), 2 suspended (another mode)
+        ms.send_current(state, 1 if auto else 2)
 
     # ----- applied by the control loop at a tick boundary -----------------------------------------------
     def _apply_requests(self, sample: StateSample) -> None:
@@ -913,7 +985,10 @@ class Companion:
                 self.statustext("GUIDED: tracking the setpoint stream", mav.MAV_SEVERITY_INFO)
             if self._stream.push(t_sp - self._stream_t0, sp.p, sp.v, sp.a):
                 self._stream_last_t = t_sp
-        if self._stream is not None and now_v - self._stream_last_t > self.tunables.stream_stale_s:
+                self._stream_last_wall = sp.rx_time
+        # Stale on the stream's own clock (when its setpoints arrive), not the vehicle's: a SITL in
+        # lockstep runs many times faster than a ground station streaming in real time.
+        if self._stream is not None and sample.rx_time - self._stream_last_wall > self.tunables.stream_stale_s:
             last = self._stream.states(np.array([self._stream_last_t - self._stream_t0]), float(sample.x[3]))[0]
             self._stream = None
             self.ap.set_mission(self._hold("guided", last[:3]))
@@ -944,8 +1019,9 @@ class Companion:
         try:
             if not self.wait_for_vehicle(vehicle_timeout_s):
                 host, port = self.cfg.vehicle_address
-                self._note(f"no message from the vehicle at {host}:{port} within {vehicle_timeout_s:g} s "
-                           f"(is it running? is --vehicle right?)")
+                self.exit_reason = (f"no message from the vehicle at {host}:{port} within {vehicle_timeout_s:g} s "
+                                    f"(is it running? is --vehicle right?)")
+                self._note(self.exit_reason)
                 return False
             self.request_streams()
             self.ready = True
@@ -953,6 +1029,7 @@ class Companion:
                 self._resume()
             if start:
                 if not self.arm_and_manual():
+                    self.exit_reason = "the vehicle did not arm (or take MANUAL)"
                     return False
                 self.exit_on_complete = True
                 self.mode = MODE_AUTO
@@ -984,6 +1061,9 @@ class Companion:
         while not self._stop.is_set():
             if wall_end is not None and time.monotonic() > wall_end:
                 self._note("wall-clock limit reached")
+                break
+            if self.exit_reason is not None:  # a --start mission that can no longer complete
+                self.statustext(f"ending: {self.exit_reason}", mav.MAV_SEVERITY_CRITICAL)
                 break
             # In lockstep the vehicle's clock waits for us, so a slow machine is not a dead link.
             timeout = self.tunables.state_timeout_s

@@ -436,7 +436,8 @@ nan, inf = math.nan, math.inf
     ([wp(0), wp(1, z=nan)], mav.MAV_MISSION_INVALID_PARAM7),
     ([wp(0), wp(1, x=inf)], mav.MAV_MISSION_INVALID_PARAM5_X),
     ([wp(0), wp(1, p1=inf)], mav.MAV_MISSION_INVALID_PARAM1),
-    ([wp(0), wp(1, 178, p2=nan)], mav.MAV_MISSION_INVALID_PARAM2),
+    ([wp(0), wp(1, 178, p2=inf)], mav.MAV_MISSION_INVALID_PARAM2),
+    ([wp(0), wp(1, 178, p1=3.0, p2=0.3)], mav.MAV_MISSION_INVALID_PARAM1),                        # descent speed
     ([wp(0), wp(1, z=1e6)], mav.MAV_MISSION_INVALID_PARAM7),
     ([wp(0), wp(1, x=1e6)], mav.MAV_MISSION_INVALID_PARAM5_X),
     ([wp(0), wp(1, x=1e9, y=5.92, frame=MAV_FRAME_GLOBAL)], mav.MAV_MISSION_INVALID_PARAM5_X),   # lat 1e9

@@ -199,6 +199,31 @@ def test_feed_forward_thrust_within_fraction(flown, params):
         assert np.all(np.abs(ff) <= LIMITS.thrust_fraction * params.thrust_limit_array)
 
 
+def _leg_speeds(items, params):
+    mission = compile_items(items, params, LIMITS, None)
+    ref = PathReference(mission.phases[0], np.asarray(mission.start_position), 0.0)
+    tau = np.arange(0.0, ref.duration_s, 0.05)
+    S = ref.states(tau, 0.0)
+    speed, x = np.hypot(S[:, 4], S[:, 6]), S[:, 0]
+    return speed[(x > 40) & (x < 55)], speed[(x > 70) & (x < 85)]
+
+
+def test_change_speed_nan_keeps_and_minus_two_restores_the_speed(params):
+    """MAVLink's "unchanged/default" values: NaN (as MAVSDK and QGroundControl leave unset fields) and -1
+    keep the speed in force, -2 goes back to the mission's default; NaN in param1/3/4 is accepted."""
+    slow = 0.3
+    for unchanged in (math.nan, -1.0):
+        items = numbered((WP, dict(x=30, y=0, z=2)), (SPEED, dict(p2=slow, p3=math.nan, p4=math.nan)),
+                         (WP, dict(x=60, y=0, z=2)), (SPEED, dict(p1=math.nan, p2=unchanged)),
+                         (WP, dict(x=90, y=0, z=2, p4=math.nan)))
+        leg2, leg3 = _leg_speeds(items, params)
+        assert np.allclose(leg2, slow, atol=1e-6) and np.allclose(leg3, slow, atol=1e-6)
+    items = numbered((WP, dict(x=30, y=0, z=2)), (SPEED, dict(p2=slow)), (WP, dict(x=60, y=0, z=2)),
+                     (SPEED, dict(p2=-2.0)), (WP, dict(x=90, y=0, z=2)))
+    leg2, leg3 = _leg_speeds(items, params)
+    assert np.allclose(leg2, slow, atol=1e-6) and np.allclose(leg3, LIMITS.speed, atol=1e-6)
+
+
 def test_change_speed_sets_the_cruise_speed(params):
     slow = 0.3
     items = numbered((WP, dict(x=30, y=0, z=2)), (SPEED, dict(p2=slow)), (WP, dict(x=60, y=0, z=2)))
@@ -320,7 +345,8 @@ def refused(items, params, origin=None, limits=LIMITS):
          ["orbit", f"{LIMITS.max_range_m:g}"]),
         (item(2, SPEED, p2=0.9), plan.MAV_MISSION_INVALID_PARAM2, ["0.9", "u_max"]),
         (item(2, SPEED, p2=0.0), plan.MAV_MISSION_INVALID_PARAM2, ["speed 0"]),
-        (item(2, SPEED, p2=math.nan), plan.MAV_MISSION_INVALID_PARAM2, ["speed", "nan"]),
+        (item(2, SPEED, p2=math.inf), plan.MAV_MISSION_INVALID_PARAM2, ["speed", "inf"]),
+        (item(2, SPEED, p1=2.0, p2=0.3), plan.MAV_MISSION_INVALID_PARAM1, ["speed type", "climb"]),
         (item(2, WP, 47.0, 8.0, -3, frame=MAV_FRAME_GLOBAL_RELATIVE_ALT_INT), plan.MAV_MISSION_DENIED,
          ["GPS_GLOBAL_ORIGIN"]),
         (item(2, WP, 47.0, 8.0, 397, frame=MAV_FRAME_GLOBAL), plan.MAV_MISSION_DENIED, ["GPS_GLOBAL_ORIGIN"]),
@@ -444,12 +470,16 @@ def test_runner_reports_each_item_once_in_order(compiled):
     # current_item: the next item not reached, never going back; None at the end.
     seen = [c for c in currents if c is not None]
     assert seen == sorted(seen) and seen[0] == 1 and currents[-1] is None
-    # The hold of a stop: from reaching it to the phase's completion.
+    # A stop is reached when it is done (as ArduPilot sends MISSION_ITEM_REACHED): at the phase's
+    # completion, its hold after the arrival (the first tick holding the end point: the vehicle here
+    # follows the reference exactly).
     T = 0.25
-    for spec in compiled.phases:
+    for index, spec in enumerate(compiled.phases):
         t_reached = next(e.t for e in events if e.kind == "reached" and e.item == spec.item)
         t_done = next(e.t for e in events if e.kind == "completed" and e.item == spec.item)
-        assert spec.hold_s <= t_done - t_reached < spec.hold_s + T + 1e-9
+        assert t_reached == t_done
+        t_arrive = T * (1 + next(k for k, (i, kind) in enumerate(kinds) if i == index and kind == "setpoint"))
+        assert spec.hold_s <= t_done - t_arrive < spec.hold_s + T + 1e-9
     # Trajectory while the path moves, set-point while holding its end.
     assert {k for _, k in kinds} == {"trajectory", "setpoint"}
     for index in range(len(compiled.phases)):
@@ -495,7 +525,8 @@ def test_setpoint_hold(params):
         runner, events, _, _ = drive(mission, x, follow=False)
         done = next(e for e in events if e.kind == "completed")
         reached = next(e for e in events if e.kind == "reached")
-        assert reached.item == 7 and done.t - reached.t == pytest.approx(hold)
+        # At the target from the first update (t = 0.25 s); reached when done, after the hold.
+        assert reached.item == 7 and reached.t == done.t and done.t - 0.25 == pytest.approx(hold)
     forever = Mission("m", (SetpointSpec("sp", target, 0.5, 0.05, 0.1, math.inf, hold_s=math.inf),))
     runner, events, _, _ = drive(forever, np.zeros(8), t_max=50.0, follow=False)
     assert not runner.finished and not runner.failed

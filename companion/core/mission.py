@@ -173,13 +173,12 @@ class MissionRunner:
         return out
 
     def _arrive(self, dist: float, tolerance: float, hold_s: float, items, t: float) -> tuple[bool, list[PhaseEvent]]:
-        """Within ``tolerance`` for the first time: the items are reached; done ``hold_s`` after that."""
-        events: list[PhaseEvent] = []
+        """Within ``tolerance`` for the first time, the hold begins; done ``hold_s`` after that, and only
+        then are the items reached (ArduPilot's MISSION_ITEM_REACHED: the item is done, its hold too)."""
         if self._reached_at is None and dist <= tolerance:
             self._reached_at = t
-            events = self._reach(items, t)
         done = self._reached_at is not None and t - self._reached_at >= hold_s - 1e-9
-        return done, events
+        return done, (self._reach(items, t) if done else [])
 
     def _marks(self, tau: float, t: float) -> list[PhaseEvent]:
         """"reached" events of a path's items whose marks the reference has passed by phase time tau."""

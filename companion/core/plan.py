@@ -18,7 +18,9 @@ Conventions:
   param3/4 ignored), NAV_LOITER_TURNS (param1 turns > 0, param3 radius [m], its sign the direction:
   positive clockwise seen from above, i.e. psi increasing; centre = the item's position), NAV_LOITER_TIME
   (hold param1 [s] at the point), DO_CHANGE_SPEED (param2 speed [m/s], -1 = no change, else in
-  (0, speed_fraction * u_max]). Anything else: MAV_MISSION_UNSUPPORTED. NaN / inf in a used field:
+  (0, speed_fraction * u_max]; -2 = back to the mission's default speed; NaN = no change; param1 speed
+  type 0 or 1 (or NaN), climb/descent speeds refused). NaN where MAVLink says "unset/default" (a
+  waypoint's yaw, param3/param4 of the DO item) is accepted and kept. Anything else: MAV_MISSION_UNSUPPORTED. NaN / inf in a used field:
   MAV_MISSION_INVALID_PARAMn (x, y, z: PARAM5_X, PARAM6_Y, PARAM7); a point outside the depth range:
   PARAM7, beyond ``max_range_m`` from the origin: PARAM5_X (an orbit reaching beyond it: PARAM3).
 - **Phases.** A phase is a C1 path (:class:`~companion.core.references.PathSpec`) from where the vehicle
@@ -38,8 +40,9 @@ Conventions:
   a mission whose feed-forward thrust (inverse dynamics along the reference sampled every 0.25 s) exceeds
   ``thrust_fraction`` of a thrust limit on any axis, or whose curve leaves the depth range (PARAM7).
 - **Items reached.** Each item 1..n-1 flown gets one "reached" event of the mission runner: a
-  pass-through waypoint when the reference passes it, an orbit when its turns are done, a stop when the
-  vehicle is within its acceptance radius, a DO_CHANGE_SPEED where it takes effect.
+  pass-through waypoint when the reference passes it, an orbit when its turns are done, a stop when it is
+  done: the vehicle came within its acceptance radius and held there for its hold time (as ArduPilot
+  sends MISSION_ITEM_REACHED), a DO_CHANGE_SPEED where it takes effect.
 """
 
 from __future__ import annotations
@@ -83,6 +86,12 @@ MAV_MISSION_INVALID_PARAM7 = 12
 MAV_MISSION_INVALID_SEQUENCE = 13
 MAV_MISSION_DENIED = 14
 
+#: DO_CHANGE_SPEED param1 (SPEED_TYPE): airspeed (through the water) and ground speed set the cruise.
+SPEED_TYPES_HORIZONTAL = (0.0, 1.0)
+#: DO_CHANGE_SPEED param2: -1 no change, -2 back to the default (NaN, "unset", is no change too).
+SPEED_NO_CHANGE = -1.0
+SPEED_DEFAULT = -2.0
+SPEED_UNCHANGED = (SPEED_NO_CHANGE, SPEED_DEFAULT)
 NAV_COMMANDS = (MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_LOITER_TURNS, MAV_CMD_NAV_LOITER_TIME)
 SUPPORTED_COMMANDS = (*NAV_COMMANDS, MAV_CMD_DO_CHANGE_SPEED)
 GLOBAL_FRAMES = (MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_INT)
@@ -255,11 +264,15 @@ def check_item(item: MissionItem, limits: PlanLimits, params: VehicleParams, ori
         raise PlanError(seq, result, message, cmd)
 
     if cmd == MAV_CMD_DO_CHANGE_SPEED:
+        kind = item.param1
+        if not (math.isnan(kind) or kind in SPEED_TYPES_HORIZONTAL):
+            fail(MAV_MISSION_INVALID_PARAM1, f"speed type {kind!r}: only 0 (airspeed: through water) or 1 "
+                                             f"(ground speed); climb/descent speeds are not supported")
         speed = item.param2
+        if speed in SPEED_UNCHANGED or math.isnan(speed):
+            return
         if not math.isfinite(speed):
             fail(MAV_MISSION_INVALID_PARAM2, f"speed is not finite ({speed})")
-        if speed == -1:
-            return
         top = limits.speed_fraction * params.speed_limits[0]
         if not 0 < speed <= top:
             fail(MAV_MISSION_INVALID_PARAM2,
@@ -319,6 +332,16 @@ def check_item(item: MissionItem, limits: PlanLimits, params: VehicleParams, ori
                  f"beyond max_range_m {limits.max_range_m:g} m")
 
 
+def _new_speed(item: MissionItem, speed: float, limits: PlanLimits) -> float:
+    """The cruise speed after a (checked) DO_CHANGE_SPEED: -1 or NaN unchanged, -2 the default."""
+    v = item.param2
+    if math.isnan(v) or v == SPEED_NO_CHANGE:
+        return speed
+    if v == SPEED_DEFAULT:
+        return float(limits.speed)
+    return float(v)
+
+
 def _home_position(home: MissionItem, limits: PlanLimits, origin: Origin | None) -> tuple[float, float, float] | None:
     try:
         p = item_position(home, origin)
@@ -351,8 +374,8 @@ def compile_items(items: Sequence[MissionItem], params: VehicleParams, limits: P
     by_seq = {item.seq: item for item in items}
     speed = float(limits.speed)
     for item in items[1:first]:
-        if item.command == MAV_CMD_DO_CHANGE_SPEED and item.param2 != -1:
-            speed = float(item.param2)
+        if item.command == MAV_CMD_DO_CHANGE_SPEED:
+            speed = _new_speed(item, speed, limits)
     flown = items[first:]
     nav = [item for item in flown if item.command in NAV_COMMANDS]
     if not nav:
@@ -366,8 +389,7 @@ def compile_items(items: Sequence[MissionItem], params: VehicleParams, limits: P
     pending: list[int] = []
     for item in flown:
         if item.command == MAV_CMD_DO_CHANGE_SPEED:
-            if item.param2 != -1:
-                speed = float(item.param2)
+            speed = _new_speed(item, speed, limits)
             (current[-1]["also"] if current else pending).append(item.seq)
             continue
         pos = positions[item.seq]

@@ -23,6 +23,7 @@ Coordinates: MISSION_ITEM_INT carries lat/lon x 1e7 in global frames and metres 
 from __future__ import annotations
 
 import math
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -50,6 +51,51 @@ def item_from_int(msg) -> MissionItem:
     return MissionItem(int(msg.seq), int(msg.frame), int(msg.command), int(msg.current), int(msg.autocontinue),
                        float(msg.param1), float(msg.param2), float(msg.param3), float(msg.param4),
                        msg.x * scale, msg.y * scale, float(msg.z))
+
+
+def _json_float(v: float):
+    """A float for a JSON state file: itself when finite, else its float32 bits (NaN means
+    "unchanged/default" in MAVLink and comes back bit for bit; JSON has no NaN)."""
+    if math.isfinite(v):
+        return v
+    return {"f32": struct.pack(">f", v).hex()}
+
+
+def _float_from_json(v) -> float:
+    if isinstance(v, dict):
+        bits = bytes.fromhex(str(v["f32"]))
+        if len(bits) != 4:
+            raise ValueError(f"f32 {v['f32']!r}: not 4 bytes")
+        return struct.unpack(">f", bits)[0]
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError(f"{v!r} is not a number")
+    return float(v)
+
+
+FLOAT_FIELDS = ("param1", "param2", "param3", "param4", "x", "y", "z")
+INT_FIELDS = ("seq", "frame", "command", "current", "autocontinue")
+
+
+def item_to_json(item: MissionItem) -> dict:
+    """A mission item for the state file (NaN kept as its float32 bits)."""
+    return {**{f: int(getattr(item, f)) for f in INT_FIELDS},
+            **{f: _json_float(float(getattr(item, f))) for f in FLOAT_FIELDS}}
+
+
+def item_from_json(d: dict) -> MissionItem:
+    """The inverse of :func:`item_to_json`; ValueError/KeyError/TypeError for a malformed entry."""
+    if not isinstance(d, dict):
+        raise TypeError(f"{d!r} is not an object")
+    unknown = set(d) - set(INT_FIELDS) - set(FLOAT_FIELDS)
+    if unknown:
+        raise ValueError(f"unknown keys {sorted(unknown)}")
+    ints = {}
+    for f in INT_FIELDS:
+        v = d[f]
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ValueError(f"{f} {v!r} is not an integer")
+        ints[f] = v
+    return MissionItem(**ints, **{f: _float_from_json(d[f]) for f in FLOAT_FIELDS})
 
 
 def item_from_float(msg) -> MissionItem:
@@ -340,12 +386,12 @@ class MissionServer:
             self.counters.items_re_requested += 1
             self._request(up, len(up.items))
 
-    def send_current(self, state: int | None = None) -> None:
-        """MISSION_CURRENT (seq, total, mission_state) to every ground station."""
+    def send_current(self, state: int | None = None, mission_mode: int = 0) -> None:
+        """MISSION_CURRENT (seq, total, mission_state, mission_mode) to every ground station."""
         total = len(self.items) - 1 if self.items else 0
         if state is None:
             state = mav.MISSION_STATE_NO_MISSION if not self.items else mav.MISSION_STATE_NOT_STARTED
-        self.ep.send(self.ep.encoder.mission_current_encode(self.current, max(0, total), state, 0))
+        self.ep.send(self.ep.encoder.mission_current_encode(self.current, max(0, total), state, mission_mode))
 
     def item_reached(self, seq: int) -> None:
         self.ep.send(self.ep.encoder.mission_item_reached_encode(seq))

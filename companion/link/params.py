@@ -4,7 +4,9 @@ PARAM_REQUEST_LIST streams every PARAM_VALUE (with ``param_index`` and ``param_c
 PARAM_REQUEST_READ answers one, by name or by index; PARAM_SET validates the value and answers
 PARAM_VALUE with the value now in force: the new one, or the unchanged one with a STATUSTEXT saying why
 the set was refused. An unknown name gets no PARAM_VALUE (as the protocol specifies) but a STATUSTEXT.
-Values travel as float32, as ArduPilot sends them; integer parameters are typed INT32 and rounded.
+Values travel as float32, as ArduPilot sends them: an INT32 parameter's value is C-cast (10 travels as
+10.0f; AUTOPILOT_VERSION declares MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST). A value for an integer
+parameter that is not integral is refused, not rounded (a bytewise-encoded 1 arrives as 1.4e-45).
 """
 
 from __future__ import annotations
@@ -62,8 +64,10 @@ class ParamTable:
             return f"unknown parameter {name}"
         if not isinstance(value, (int, float)) or not math.isfinite(value):
             return f"{name}: value {value!r} is not a finite number"
-        if spec.integer:
-            value = float(round(value))
+        if spec.integer and value != math.floor(value):
+            # A value that does not decode to an integer is refused, never rounded: a client that sent
+            # the bits of an int32 (bytewise encoding) would otherwise have 1 taken as 1.4e-45 -> 0.
+            return f"{name}={value:g} is not an integer (C-cast encoding)"
         if not spec.minimum <= value <= spec.maximum:
             return f"{name}={value:g} outside [{spec.minimum:g}, {spec.maximum:g}]"
         if spec.choices is not None and int(value) not in spec.choices:
