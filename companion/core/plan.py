@@ -20,7 +20,8 @@ Conventions:
   (hold param1 [s] at the point), DO_CHANGE_SPEED (param2 speed [m/s], -1 = no change, else in
   (0, speed_fraction * u_max]; -2 = back to the mission's default speed; NaN = no change; param1 speed
   type 0 or 1 (or NaN), climb/descent speeds refused). NaN where MAVLink says "unset/default" (a
-  waypoint's yaw, param3/param4 of the DO item) is accepted and kept. Anything else: MAV_MISSION_UNSUPPORTED. NaN / inf in a used field:
+  waypoint's yaw, param3/param4 of the DO item) is accepted and kept. Anything else:
+  MAV_MISSION_UNSUPPORTED. NaN / inf in a used field:
   MAV_MISSION_INVALID_PARAMn (x, y, z: PARAM5_X, PARAM6_Y, PARAM7); a point outside the depth range:
   PARAM7, beyond ``max_range_m`` from the origin: PARAM5_X (an orbit reaching beyond it: PARAM3).
 - **Phases.** A phase is a C1 path (:class:`~companion.core.references.PathSpec`) from where the vehicle
