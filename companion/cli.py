@@ -8,6 +8,17 @@ import sys
 from collections.abc import Sequence
 
 
+def _positive(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number > 0")
+    return value
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from companion.training.pipeline import train
 
@@ -203,12 +214,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
         dither=False if args.no_dither else None, tlog_path=args.tlog, gcs=args.gcs, gcs_bind=args.gcs_bind,
         state_dir=args.state_dir, no_gcs=args.no_gcs, signing_key=args.signing_key,
         signing_passphrase_env=args.signing_passphrase_env, sign_vehicle_link=args.sign_vehicle_link or None,
-        input_delay_s=args.input_delay,
+        input_delay_s=args.input_delay, vehicle_timeout_s=args.vehicle_timeout,
     )
     if args.json:
         print(json.dumps(summary, indent=1))
     elif args.start:
         _print_summary(summary)
+    if summary.get("exit_reason"):  # systemd's Restart=on-failure sees a run that could not go on
+        print(f"companion: {summary['exit_reason']}", file=sys.stderr)
+        return 1
     return 0 if summary["completed"] or not args.start else 1
 
 
@@ -402,6 +416,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--summary", help="write the run's summary (JSON) here at the end")
     p.add_argument("--tlog", help="record the MAVLink traffic, both directions, to this .tlog")
     p.add_argument("--max-wall", type=float, help="stop after this many seconds of wall clock")
+    p.add_argument("--vehicle-timeout", type=_positive, default=10.0, metavar="S",
+                   help="exit with status 1 when no vehicle message arrives within S seconds (default 10)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=_cmd_run)
