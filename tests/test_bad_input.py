@@ -377,7 +377,10 @@ def test_bad_inputs_campaign_is_the_bad_inputs_part_of_bench_faults():
     assert res["crashes"] == 0 and res["bad_commands"] == 0, res
     assert res["tried"] == sum(v["tried"] for v in res["by_kind"].values()) > 3 * 400
     assert {"flood_gcs_link", "flood_vehicle_link", "flood_sitl", "fuzz_gcs_link", "fuzz_vehicle_link",
-            "fuzz_sitl", "missions_params", "files"} <= set(res["by_kind"])
+            "fuzz_sitl", "missions_params", "commands", "files"} <= set(res["by_kind"])
+    # odd-but-finite command parameters while flying (ARM_DISARM 0.3, mode 3.5, PX4's mode encoding...):
+    # each refused with its MAV_RESULT and the mode and armed state unchanged
+    assert res["by_kind"]["commands"]["tried"] >= 40 and res["wrong_answers"] == 0, res["by_kind"]["commands"]
     assert res["ticked_through_flood"] and res["thrust_commands_checked"] > 0
 
 

@@ -619,6 +619,56 @@ def mission_param_cases(comp) -> dict[str, Callable[[GcsProbe], bool]]:
     }
 
 
+def command_cases(comp) -> dict[str, Callable[[GcsProbe], bool]]:
+    """Odd-but-finite values for every command the GCS link takes, as COMMAND_LONG and COMMAND_INT, while
+    the vehicle flies: each refused with its MAV_RESULT (companion.link.commands), mode and armed state
+    unchanged. name -> fn(probe) -> right answer."""
+    target = (comp.gcs.ep.system_id, comp.gcs.ep.component_id)
+    denied, failed = (mav.MAV_RESULT_DENIED,), (mav.MAV_RESULT_FAILED,)
+
+    def case(cmd: int, params: tuple[float, ...], expect: tuple[int, ...], as_int: bool):
+        def run(probe: GcsProbe) -> bool:
+            probe.drain()
+            before = (comp.mode, comp.vehicle_armed)
+            p = list(params) + [0.0] * (7 - len(params))
+            if as_int:
+                msg = probe.encoder.command_int_encode(*target, 0, cmd, 0, 0, *p[:4], int(p[4]), int(p[5]), p[6])
+            else:
+                msg = probe.encoder.command_long_encode(*target, cmd, 0, *p)
+            probe.send(msg)
+            ack = probe.wait("COMMAND_ACK", 2.0, lambda m: m.command == cmd)
+            time.sleep(0.05)
+            return ack is not None and ack.result in expect and (comp.mode, comp.vehicle_armed) == before
+        return run
+
+    odd = {
+        "arm_disarm_0.3": (mav.MAV_CMD_COMPONENT_ARM_DISARM, (0.3,), denied),
+        "arm_disarm_0.9999": (mav.MAV_CMD_COMPONENT_ARM_DISARM, (0.9999,), denied),
+        "arm_disarm_2": (mav.MAV_CMD_COMPONENT_ARM_DISARM, (2.0,), denied),
+        "arm_disarm_-1": (mav.MAV_CMD_COMPONENT_ARM_DISARM, (-1.0,), denied),
+        "arm_disarm_1e-30": (mav.MAV_CMD_COMPONENT_ARM_DISARM, (1e-30,), denied),
+        "disarm_force_21195": (mav.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 21195.0), denied),
+        "mode_3.5": (mav.MAV_CMD_DO_SET_MODE, (1.0, 3.5), denied),
+        "mode_-3": (mav.MAV_CMD_DO_SET_MODE, (1.0, -3.0), denied),
+        "mode_1e9": (mav.MAV_CMD_DO_SET_MODE, (1.0, 1e9), failed),
+        "mode_no_custom_flag": (mav.MAV_CMD_DO_SET_MODE, (0.0, 19.0), denied),
+        "mode_px4_auto_mission": (mav.MAV_CMD_DO_SET_MODE, (129.0, 4.0, 4.0), denied),
+        "mode_base_1.5": (mav.MAV_CMD_DO_SET_MODE, (1.5, 19.0), denied),
+        "mission_start_2.5": (mav.MAV_CMD_MISSION_START, (2.5,), denied),
+        "mission_start_-4": (mav.MAV_CMD_MISSION_START, (-4.0,), denied),
+        "mission_start_last_7": (mav.MAV_CMD_MISSION_START, (1.0, 7.0), denied),
+        "set_current_1.5": (mav.MAV_CMD_DO_SET_MISSION_CURRENT, (1.5,), denied),
+        "set_current_-2": (mav.MAV_CMD_DO_SET_MISSION_CURRENT, (-2.0,), denied),
+        "set_current_reset_0.5": (mav.MAV_CMD_DO_SET_MISSION_CURRENT, (1.0, 0.5), denied),
+        "request_message_0.5": (mav.MAV_CMD_REQUEST_MESSAGE, (0.5,), denied),
+        "request_message_-1": (mav.MAV_CMD_REQUEST_MESSAGE, (-1.0,), denied),
+        "request_message_1e12": (mav.MAV_CMD_REQUEST_MESSAGE, (1e12,), denied),
+        "capabilities_0.5": (mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, (0.5,), denied),
+    }
+    return {f"{name}_{'int' if as_int else 'long'}": case(cmd, params, expect, as_int)
+            for name, (cmd, params, expect) in odd.items() for as_int in (False, True)}
+
+
 def gcs_hints(comp) -> dict:
     return hints_for((comp.gcs.ep.system_id, comp.gcs.ep.component_id), GCS_COMMANDS, comp.table.order)
 
@@ -682,6 +732,13 @@ def bad_inputs(quick: bool = True, seed: int = 1, per_port: int | None = None, p
         wrong = [name for name, case in cases.items() if not case(probe)]
         probe.close()
         by_kind["missions_params"] = {"tried": len(cases), "crashes": 0, "wrong_answers": wrong}
+        # --- odd-but-finite command parameters, while flying: refused, nothing changed ---------------------
+        probe = GcsProbe(comp.gcs.ep.address)
+        cmd_cases = command_cases(comp)
+        wrong_cmd = [name for name, case in cmd_cases.items() if not case(probe)]
+        probe.close()
+        by_kind["commands"] = {"tried": len(cmd_cases), "crashes": 0, "wrong_answers": wrong_cmd}
+        wrong += wrong_cmd
         # --- fuzzed messages of every type each side handles --------------------------------------------
         sides = {
             "gcs_link": (GCS_TYPES, comp.gcs.ep.address, gcs_hints(comp), lambda: (255, rng.choice((190, 0, 255)))),
