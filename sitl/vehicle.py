@@ -3,7 +3,8 @@
 What it does, as ArduSub does it (see docs/mavlink.md for the full mapping):
 
 - HEARTBEAT at 1 Hz (wall clock) as MAV_TYPE_SUBMARINE / MAV_AUTOPILOT_ARDUPILOTMEGA with ArduSub's
-  mode numbers; arming by MAV_CMD_COMPONENT_ARM_DISARM, modes by MAV_CMD_DO_SET_MODE or SET_MODE,
+  mode numbers; arming by MAV_CMD_COMPONENT_ARM_DISARM (param1 1 arms, 0 disarms, anything else is
+  UNSUPPORTED, as ArduSub answers it), modes by MAV_CMD_DO_SET_MODE or SET_MODE (custom modes only),
   each answered by COMMAND_ACK. Only MANUAL (19) is simulated: its thrust path is direct.
 - State out on the vehicle's clock: ATTITUDE, LOCAL_POSITION_NED, ODOMETRY (BODY_FRD velocities),
   SYS_STATUS, SERVO_OUTPUT_RAW, ESC_INFO (failure flags) and ESC_STATUS, at the rates of
@@ -89,6 +90,8 @@ MSG_IDS = {
 }
 IDS_TO_NAME = {v: k for k, v in MSG_IDS.items()}
 LOCKSTEP_FRAME_S = 0.1  # advance per command in lockstep when no state stream is on
+#: float32's epsilon: ArduPilot's is_equal / is_zero on a command's float parameters.
+FLT_EPSILON = float(np.finfo(np.float32).eps)
 
 
 @dataclass
@@ -545,9 +548,15 @@ class SitlVehicle:
             self.ep.send_raw(rx.raw, others)
 
     def _set_mode(self, custom_mode: int, base_mode: int) -> int:
+        """DO_SET_MODE / SET_MODE, read as ArduSub reads them (GCS_Common.cpp _set_mode_common): only a
+        custom mode (MAV_MODE_FLAG_CUSTOM_MODE_ENABLED in the base mode, else DENIED), and only one of
+        ArduSub's (else "No such mode N"). ArduSub answers an unknown mode FAILED; this SITL has always
+        answered DENIED and tests/test_sitl.py holds it to that. Never taken as another mode: ArduSub
+        truncates the number to a byte (275 is MANUAL there), this SITL refuses it."""
         if not base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return mav.MAV_RESULT_DENIED
         if custom_mode not in MODES.values():
+            self.statustext(f"No such mode {custom_mode}", mav.MAV_SEVERITY_WARNING)
             return mav.MAV_RESULT_DENIED
         if custom_mode not in SIMULATED_MODES:
             name = next(k for k, v in MODES.items() if v == custom_mode)
@@ -585,18 +594,24 @@ class SitlVehicle:
             self.reboot()
             return
         elif cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
-            if p[0] == 1.0:
+            # As ArduSub (GCS_Common.cpp handle_command_component_arm_disarm): is_equal(param1, 1) arms,
+            # is_zero(param1) disarms (float32 tolerance), anything else is UNSUPPORTED; arming or
+            # disarming again is ACCEPTED without a word. param2 (2989 / 21196, force) changes nothing:
+            # this SITL has no arming checks and disarms in any state, as ArduSub does.
+            if abs(p[0] - 1.0) < FLT_EPSILON:
+                if not self.armed:
+                    self.statustext("Arming motors", mav.MAV_SEVERITY_INFO)
                 self.armed = True
                 result = mav.MAV_RESULT_ACCEPTED
-                self.statustext("Arming motors", mav.MAV_SEVERITY_INFO)
-            elif p[0] == 0.0:
+            elif abs(p[0]) < FLT_EPSILON:
+                if self.armed:
+                    self.statustext("Disarming motors", mav.MAV_SEVERITY_INFO)
                 self.armed = False
                 self.demand = np.zeros(4)
                 self._demand_q.clear()
                 result = mav.MAV_RESULT_ACCEPTED
-                self.statustext("Disarming motors", mav.MAV_SEVERITY_INFO)
             else:
-                result = mav.MAV_RESULT_DENIED
+                result = mav.MAV_RESULT_UNSUPPORTED
         elif cmd == mav.MAV_CMD_DO_SET_MODE:
             result = self._set_mode(int(p[1]), int(p[0]))
         elif cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
