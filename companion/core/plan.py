@@ -2,7 +2,7 @@
 
 The link layer decodes MISSION_ITEM_INT into :class:`MissionItem` and calls :func:`check_item` per item
 (to answer MISSION_ACK with the right MAV_MISSION_RESULT) and :func:`compile_items` for the whole list.
-No I/O and no pymavlink here: the MAVLink numbers (common.xml) are plain ints.
+No I/O and no pymavlink here: the MAVLink numbers come from :mod:`companion.protocol.enums`.
 
 Conventions:
 
@@ -58,34 +58,34 @@ from companion.core.dynamics import Dynamics
 from companion.core.mission import Mission
 from companion.core.references import PathElement, PathOrbit, PathPoint, PathReference, PathSpec
 from companion.core.vehicle import VehicleParams
+from companion.protocol.enums import GLOBAL_FRAMES, RELATIVE_ALT_FRAMES, MavCmd, MavFrame, MavMissionResult
+from companion.protocol.geodesy import EARTH_RADIUS_M, Origin, geodetic_to_ned, ned_to_geodetic  # noqa: F401 (re-export)
 
-# MAV_FRAME
-MAV_FRAME_GLOBAL = 0
-MAV_FRAME_LOCAL_NED = 1
-MAV_FRAME_GLOBAL_RELATIVE_ALT = 3
-MAV_FRAME_GLOBAL_INT = 5
-MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
-# MAV_CMD
-MAV_CMD_NAV_WAYPOINT = 16
-MAV_CMD_NAV_LOITER_TURNS = 18
-MAV_CMD_NAV_LOITER_TIME = 19
-MAV_CMD_DO_CHANGE_SPEED = 178
-# MAV_MISSION_RESULT
-MAV_MISSION_ACCEPTED = 0
-MAV_MISSION_ERROR = 1
-MAV_MISSION_UNSUPPORTED_FRAME = 2
-MAV_MISSION_UNSUPPORTED = 3
-MAV_MISSION_NO_SPACE = 4
-MAV_MISSION_INVALID = 5
-MAV_MISSION_INVALID_PARAM1 = 6
-MAV_MISSION_INVALID_PARAM2 = 7
-MAV_MISSION_INVALID_PARAM3 = 8
-MAV_MISSION_INVALID_PARAM4 = 9
-MAV_MISSION_INVALID_PARAM5_X = 10
-MAV_MISSION_INVALID_PARAM6_Y = 11
-MAV_MISSION_INVALID_PARAM7 = 12
-MAV_MISSION_INVALID_SEQUENCE = 13
-MAV_MISSION_DENIED = 14
+# The MAVLink numbers (companion.protocol.enums), under the names this module has always exported.
+MAV_FRAME_GLOBAL = MavFrame.GLOBAL
+MAV_FRAME_LOCAL_NED = MavFrame.LOCAL_NED
+MAV_FRAME_GLOBAL_RELATIVE_ALT = MavFrame.GLOBAL_RELATIVE_ALT
+MAV_FRAME_GLOBAL_INT = MavFrame.GLOBAL_INT
+MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = MavFrame.GLOBAL_RELATIVE_ALT_INT
+MAV_CMD_NAV_WAYPOINT = MavCmd.NAV_WAYPOINT
+MAV_CMD_NAV_LOITER_TURNS = MavCmd.NAV_LOITER_TURNS
+MAV_CMD_NAV_LOITER_TIME = MavCmd.NAV_LOITER_TIME
+MAV_CMD_DO_CHANGE_SPEED = MavCmd.DO_CHANGE_SPEED
+MAV_MISSION_ACCEPTED = MavMissionResult.ACCEPTED
+MAV_MISSION_ERROR = MavMissionResult.ERROR
+MAV_MISSION_UNSUPPORTED_FRAME = MavMissionResult.UNSUPPORTED_FRAME
+MAV_MISSION_UNSUPPORTED = MavMissionResult.UNSUPPORTED
+MAV_MISSION_NO_SPACE = MavMissionResult.NO_SPACE
+MAV_MISSION_INVALID = MavMissionResult.INVALID
+MAV_MISSION_INVALID_PARAM1 = MavMissionResult.INVALID_PARAM1
+MAV_MISSION_INVALID_PARAM2 = MavMissionResult.INVALID_PARAM2
+MAV_MISSION_INVALID_PARAM3 = MavMissionResult.INVALID_PARAM3
+MAV_MISSION_INVALID_PARAM4 = MavMissionResult.INVALID_PARAM4
+MAV_MISSION_INVALID_PARAM5_X = MavMissionResult.INVALID_PARAM5_X
+MAV_MISSION_INVALID_PARAM6_Y = MavMissionResult.INVALID_PARAM6_Y
+MAV_MISSION_INVALID_PARAM7 = MavMissionResult.INVALID_PARAM7
+MAV_MISSION_INVALID_SEQUENCE = MavMissionResult.INVALID_SEQUENCE
+MAV_MISSION_DENIED = MavMissionResult.DENIED
 
 #: DO_CHANGE_SPEED param1 (SPEED_TYPE): airspeed (through the water) and ground speed set the cruise.
 SPEED_TYPES_HORIZONTAL = (0.0, 1.0)
@@ -95,26 +95,11 @@ SPEED_DEFAULT = -2.0
 SPEED_UNCHANGED = (SPEED_NO_CHANGE, SPEED_DEFAULT)
 NAV_COMMANDS = (MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_LOITER_TURNS, MAV_CMD_NAV_LOITER_TIME)
 SUPPORTED_COMMANDS = (*NAV_COMMANDS, MAV_CMD_DO_CHANGE_SPEED)
-GLOBAL_FRAMES = (MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_INT)
-RELATIVE_FRAMES = (MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+RELATIVE_FRAMES = RELATIVE_ALT_FRAMES
 SUPPORTED_FRAMES = (MAV_FRAME_LOCAL_NED, *GLOBAL_FRAMES, *RELATIVE_FRAMES)
-COMMAND_NAMES = {
-    MAV_CMD_NAV_WAYPOINT: "NAV_WAYPOINT",
-    MAV_CMD_NAV_LOITER_TURNS: "NAV_LOITER_TURNS",
-    MAV_CMD_NAV_LOITER_TIME: "NAV_LOITER_TIME",
-    MAV_CMD_DO_CHANGE_SPEED: "DO_CHANGE_SPEED",
-}
-RESULT_NAMES = {
-    MAV_MISSION_ACCEPTED: "ACCEPTED", MAV_MISSION_ERROR: "ERROR", MAV_MISSION_UNSUPPORTED_FRAME: "UNSUPPORTED_FRAME",
-    MAV_MISSION_UNSUPPORTED: "UNSUPPORTED", MAV_MISSION_NO_SPACE: "NO_SPACE", MAV_MISSION_INVALID: "INVALID",
-    MAV_MISSION_INVALID_PARAM1: "INVALID_PARAM1", MAV_MISSION_INVALID_PARAM2: "INVALID_PARAM2",
-    MAV_MISSION_INVALID_PARAM3: "INVALID_PARAM3", MAV_MISSION_INVALID_PARAM4: "INVALID_PARAM4",
-    MAV_MISSION_INVALID_PARAM5_X: "INVALID_PARAM5_X", MAV_MISSION_INVALID_PARAM6_Y: "INVALID_PARAM6_Y",
-    MAV_MISSION_INVALID_PARAM7: "INVALID_PARAM7", MAV_MISSION_INVALID_SEQUENCE: "INVALID_SEQUENCE",
-    MAV_MISSION_DENIED: "DENIED",
-}
-#: WGS84 equatorial radius [m] (flat earth about the origin).
-EARTH_RADIUS_M = 6378137.0
+#: The mission commands by name, as refusals name them (``item 3 (NAV_LOITER_TURNS): ...``).
+COMMAND_NAMES = {command: command.name for command in SUPPORTED_COMMANDS}
+RESULT_NAMES = {result: result.name for result in MavMissionResult}
 #: The feed-forward check samples the reference this often [s].
 CHECK_STEP_S = 0.25
 #: The longest orbit one NAV_LOITER_TURNS may ask for [m] (10 h at 0.5 m/s); its reference is tabulated.
@@ -138,15 +123,6 @@ class MissionItem:
     x: float
     y: float
     z: float
-
-
-@dataclass(frozen=True)
-class Origin:
-    """The local NED frame's origin (GPS_GLOBAL_ORIGIN); ``alt_m`` AMSL [m]."""
-
-    lat_deg: float
-    lon_deg: float
-    alt_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -200,23 +176,6 @@ def command_name(command: int) -> str:
 
 
 # ----- coordinates -------------------------------------------------------------------------------
-def geodetic_to_ned(lat_deg: float, lon_deg: float, alt_m: float, origin: Origin) -> tuple[float, float, float]:
-    """(north, east, down) [m] of a point (alt AMSL) relative to ``origin``; flat earth, WGS84 a."""
-    dlat = math.radians(lat_deg - origin.lat_deg)
-    dlon = math.radians((lon_deg - origin.lon_deg + 180.0) % 360.0 - 180.0)
-    coslat = max(math.cos(math.radians(origin.lat_deg)), 1e-9)
-    return dlat * EARTH_RADIUS_M, dlon * EARTH_RADIUS_M * coslat, -(alt_m - origin.alt_m)
-
-
-def ned_to_geodetic(n: float, e: float, d: float, origin: Origin) -> tuple[float, float, float]:
-    """Inverse of :func:`geodetic_to_ned`: (lat [deg], lon [deg], alt AMSL [m])."""
-    coslat = max(math.cos(math.radians(origin.lat_deg)), 1e-9)
-    lat = origin.lat_deg + math.degrees(n / EARTH_RADIUS_M)
-    lon = origin.lon_deg + math.degrees(e / (EARTH_RADIUS_M * coslat))
-    lon = (lon + 180.0) % 360.0 - 180.0
-    return lat, lon, origin.alt_m - d
-
-
 def item_position(item: MissionItem, origin: Origin | None) -> tuple[float, float, float]:
     """The item's (x, y, z) NED [m]; raises :class:`PlanError` for an unusable frame."""
     if item.frame == MAV_FRAME_LOCAL_NED:
