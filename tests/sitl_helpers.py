@@ -39,7 +39,7 @@ def fly_lockstep(ap, params, before_tick=None, max_wall_s: float = 120.0, ticks:
     (``link_latency_ms=...``). Returns the companion, whether the mission completed, and every thrust
     command it sent.
     """
-    from companion.ground import GcsConfig
+    from companion.app.config import GcsConfig
     from companion.runtime import Companion, CompanionConfig
 
     start = np.r_[ap.runner.mission.start_position, 0, 0, 0, 0, 0]

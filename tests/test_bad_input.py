@@ -28,12 +28,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from companion.app.config import GcsConfig
+from companion.app.ground import MODE_GUIDED, SetpointError, decode_setpoint
 from companion.bench import bad_inputs as B
 from companion.config import load_controller, load_mission, load_vehicle
 from companion.core.autopilot import Autopilot
 from companion.core.plan import MAV_FRAME_GLOBAL, MAV_FRAME_LOCAL_NED, MissionItem, Origin, PlanLimits, check_point
 from companion.core.schema import ConfigError
-from companion.ground import MODE_GUIDED, GcsConfig, SetpointError, decode_setpoint
 from companion.link import thrust
 from companion.link.mavlink import Endpoint, mav
 from companion.link.missions import item_float_message, item_int_message

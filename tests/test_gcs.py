@@ -9,10 +9,10 @@ import time
 import numpy as np
 import pytest
 
+from companion.app.config import GcsConfig
 from companion.config import load_controller, load_mission, load_vehicle
 from companion.core.autopilot import Autopilot
 from companion.core.plan import MAV_FRAME_LOCAL_NED, MissionItem
-from companion.ground import GcsConfig
 from companion.link.gcs_client import GcsClient, GcsError
 from companion.link.mavlink import Endpoint, mav
 from companion.link.missions import item_int_message

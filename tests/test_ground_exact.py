@@ -13,8 +13,8 @@ import struct
 
 import pytest
 
+from companion.app.ground import MODE_NAMES
 from companion.core.plan import MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_FRAME_LOCAL_NED, MissionItem, Origin
-from companion.ground import MODE_NAMES
 from companion.link import commands as C
 from companion.link.mavlink import mav
 from companion.link.missions import item_from_json, item_int_message, item_to_json

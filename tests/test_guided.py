@@ -10,9 +10,10 @@ import time
 
 import numpy as np
 
+from companion.app.config import GcsConfig
+from companion.app.ground import ACC_IGNORE, MODE_GUIDED, VEL_IGNORE, YAW_IGNORE, YAW_RATE_IGNORE
 from companion.config import load_controller, load_mission, load_vehicle
 from companion.core.autopilot import Autopilot
-from companion.ground import ACC_IGNORE, MODE_GUIDED, VEL_IGNORE, YAW_IGNORE, YAW_RATE_IGNORE, GcsConfig
 from companion.link.mavlink import mav
 from companion.runtime import Companion, CompanionConfig
 from companion.sim import load_dt_model

@@ -8,9 +8,9 @@ import time
 
 import numpy as np
 
+from companion.app.config import GcsConfig
 from companion.config import CONFIG_DIR, load_controller, load_mission, load_vehicle
 from companion.core.autopilot import Autopilot
-from companion.ground import GcsConfig
 from companion.link.gcs_client import GcsClient
 from companion.link.mavlink import mav
 from companion.runtime import SOLVER_SAFE_AFTER, Companion, CompanionConfig

@@ -13,9 +13,10 @@ import time
 
 import numpy as np
 
+from companion.app.config import GcsConfig
+from companion.app.ground import ACC_IGNORE, MODE_GUIDED, YAW_IGNORE, YAW_RATE_IGNORE
 from companion.config import load_controller, load_mission, load_vehicle
 from companion.core.autopilot import Autopilot
-from companion.ground import ACC_IGNORE, MODE_GUIDED, YAW_IGNORE, YAW_RATE_IGNORE, GcsConfig
 from companion.link.gcs_client import GcsClient
 from companion.link.mavlink import mav
 from companion.process import free_udp_port, start_sitl, stop_process

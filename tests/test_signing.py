@@ -17,10 +17,10 @@ from pathlib import Path
 import pytest
 
 from companion import ground
+from companion.app.config import GcsConfig
 from companion.config import CONFIG_DIR, load_controller, load_mission, load_vehicle
 from companion.core.autopilot import Autopilot
 from companion.core.schema import ConfigError
-from companion.ground import GcsConfig
 from companion.link import mavlink
 from companion.link.mavlink import (
     GCS_UNSIGNED_OK,

@@ -63,7 +63,7 @@ def _companion_against_slow_sitl(input_delay_s: float, done) -> object:
     """A real-time companion (not flying) against a SITL with 100 ms each way, until ``done(comp)`` or 15 s."""
     from dataclasses import replace
 
-    from companion.ground import GcsConfig
+    from companion.app.config import GcsConfig
     from companion.runtime import Companion, CompanionConfig
 
     ctrl = load_controller("nn1")

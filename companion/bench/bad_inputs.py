@@ -345,9 +345,9 @@ class LiveRig:
     in a thread), with the handlers of both wrapped (:class:`Watch`, :class:`ThrustCheck`)."""
 
     def __init__(self, state_dir: str | Path, model: str = "nn1", watch: Watch | None = None) -> None:
+        from companion.app.config import GcsConfig
         from companion.config import load_controller, load_mission, load_vehicle
         from companion.core.autopilot import Autopilot
-        from companion.ground import GcsConfig
         from companion.runtime import Companion, CompanionConfig
         from companion.sim import load_dt_model
         from sitl.scenario import load_scenario

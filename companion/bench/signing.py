@@ -87,9 +87,9 @@ class _Station:
 
 
 def _make_companion(state_dir: Path, key_file: Path):
+    from companion.app.config import GcsConfig
     from companion.config import load_controller, load_mission, load_vehicle
     from companion.core.autopilot import Autopilot
-    from companion.ground import GcsConfig
     from companion.runtime import Companion, CompanionConfig
     from companion.sim import load_dt_model
 

@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from companion.app.config import GcsConfig
 from companion.core.plan import (
     MAV_FRAME_GLOBAL_INT,
     MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
@@ -80,20 +81,6 @@ CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPAB
                 | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
                 | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT)
-
-
-@dataclass(frozen=True)
-class GcsConfig:
-    """``[gcs]`` of config/companion.toml."""
-
-    enabled: bool = True
-    bind: Address = ("127.0.0.1", 0)
-    peers: tuple[Address, ...] = (("127.0.0.1", 14550),)
-    system_id: int | None = None  # None: the vehicle's system id
-    component_id: int = 1
-    allowed_system_ids: tuple[int, ...] = (255, 245)  # QGroundControl and MAVProxy 255, MAVSDK 245
-    relay_rate_hz: float = 10.0
-    max_items: int = 500
 
 
 @dataclass
