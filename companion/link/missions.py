@@ -29,25 +29,15 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from companion.core.plan import (
-    MAV_FRAME_GLOBAL,
-    MAV_FRAME_GLOBAL_INT,
-    MAV_FRAME_GLOBAL_RELATIVE_ALT,
-    MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-    MissionItem,
-    PlanError,
-)
+from companion.core.plan import MissionItem, PlanError, command_name
 from companion.link import mavlink
 from companion.link.mavlink import Endpoint, Received, mav
-
-GLOBAL_FRAMES = (MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_INT, MAV_FRAME_GLOBAL_RELATIVE_ALT,
-                 MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
-COMMAND_NAMES = {16: "NAV_WAYPOINT", 18: "NAV_LOITER_TURNS", 19: "NAV_LOITER_TIME", 178: "DO_CHANGE_SPEED"}
+from companion.protocol.enums import LATLON_FRAMES
 
 
 def item_from_int(msg) -> MissionItem:
     """A MISSION_ITEM_INT's fields, x/y scaled to degrees (global frames) or metres (local frames)."""
-    scale = 1e-7 if msg.frame in GLOBAL_FRAMES else 1e-4
+    scale = 1e-7 if msg.frame in LATLON_FRAMES else 1e-4
     return MissionItem(int(msg.seq), int(msg.frame), int(msg.command), int(msg.current), int(msg.autocontinue),
                        float(msg.param1), float(msg.param2), float(msg.param3), float(msg.param4),
                        msg.x * scale, msg.y * scale, float(msg.z))
@@ -110,7 +100,7 @@ def _int32(value: float) -> int:
 
 
 def item_int_message(ep: Endpoint, target: tuple[int, int], item: MissionItem, current: int):
-    scale = 1e7 if item.frame in GLOBAL_FRAMES else 1e4
+    scale = 1e7 if item.frame in LATLON_FRAMES else 1e4
     return ep.encoder.mission_item_int_encode(
         target[0], target[1], item.seq, item.frame, item.command, current, item.autocontinue,
         item.param1, item.param2, item.param3, item.param4, _int32(item.x * scale), _int32(item.y * scale),
@@ -133,7 +123,7 @@ def check_home(item: MissionItem) -> None:
 
 
 def describe(item: MissionItem) -> str:
-    return f"item {item.seq} ({COMMAND_NAMES.get(item.command, f'command {item.command}')})"
+    return f"item {item.seq} ({command_name(item.command)})"
 
 
 @dataclass

@@ -47,16 +47,12 @@ from typing import Any
 
 import numpy as np
 
-from companion.core.plan import MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL, MissionItem
-from companion.link.missions import GLOBAL_FRAMES
+from companion.core.plan import MissionItem
+from companion.protocol.enums import LATLON_FRAMES, MavAutopilot, MavCmd, MavFrame, MavType
 
 PLAN_FILE_TYPE = "Plan"
 PLAN_VERSION = 1          # PlanMasterController::kPlanFileVersion
 MISSION_VERSION = 2       # MissionController::_missionFileVersion
-MAV_CMD_DO_JUMP = 177
-MAV_FRAME_MISSION = 2
-MAV_AUTOPILOT_ARDUPILOTMEGA = 3
-MAV_TYPE_SUBMARINE = 12
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 #: complexItemType -> the versions that carry their generated items (TransectStyleComplexItem.Items).
 TRANSECT_STYLE = {"survey": (4, 5), "CorridorScan": (2,)}
@@ -165,7 +161,7 @@ class _Reader:
             if not math.isnan(values[i]) and abs(values[i]) > FLOAT32_MAX:  # 1e39, or 1e400 (inf)
                 self.fail(f"{path}.params[{i}]", f"{values[i]!r} is outside float32's range (MISSION_ITEM_INT "
                                                  f"carries p1-p4 and z as float32)")
-        scale = 1.0 if frame == MAV_FRAME_MISSION else (1e7 if frame in GLOBAL_FRAMES else 1e4)
+        scale = 1.0 if frame == MavFrame.MISSION else (1e7 if frame in LATLON_FRAMES else 1e4)
         for i, axis in ((4, "x"), (5, "y")):
             if not math.isfinite(values[i]):
                 self.fail(f"{path}.params[{i}]", f"{axis} is {'null (NaN)' if math.isnan(values[i]) else values[i]}: "
@@ -243,10 +239,10 @@ class _Reader:
                 flat.extend(dict(f, path=path) for f in self.complex(obj, path))
             else:
                 self.fail(f"{path}.type", f"unknown item type {kind!r} (\"SimpleItem\" or \"ComplexItem\")")
-        items = [MissionItem(0, MAV_FRAME_GLOBAL, MAV_CMD_NAV_WAYPOINT, 1, 1, 0.0, 0.0, 0.0, 0.0, lat, lon, alt)]
+        items = [MissionItem(0, MavFrame.GLOBAL, MavCmd.NAV_WAYPOINT, 1, 1, 0.0, 0.0, 0.0, 0.0, lat, lon, alt)]
         for seq, fields in enumerate(flat, start=1):
             path = fields.pop("path")
-            if fields["command"] == MAV_CMD_DO_JUMP:
+            if fields["command"] == MavCmd.DO_JUMP:
                 target = fields["param1"]
                 if not (math.isfinite(target) and int(target) in jump_ids):
                     self.fail(f"{path}.params[0]", f"DO_JUMP to doJumpId {target!r}, which no item has")
@@ -293,7 +289,7 @@ def _fixed(value: float, frame: int, where: str) -> float:
     """x or y as the int32 on the wire gives it back: 7 decimals (1e7) in global frames, else 4."""
     if not math.isfinite(value):
         raise PlanFileError(f"{where} is {value}: a .plan cannot hold it; save as .waypoints")
-    return round(value, 7 if frame in GLOBAL_FRAMES else 4) + 0.0
+    return round(value, 7 if frame in LATLON_FRAMES else 4) + 0.0
 
 
 def plan_document(items: Sequence[MissionItem]) -> dict[str, Any]:
@@ -302,7 +298,7 @@ def plan_document(items: Sequence[MissionItem]) -> dict[str, Any]:
     entries = []
     if items:
         h = items[0]
-        if (h.command, h.frame, h.param1, h.param2, h.param3, h.param4) != (MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL,
+        if (h.command, h.frame, h.param1, h.param2, h.param3, h.param4) != (MavCmd.NAV_WAYPOINT, MavFrame.GLOBAL,
                                                                            0, 0, 0, 0) or not h.autocontinue:
             raise PlanFileError(
                 f"item 0 (home) is command {h.command} in frame {h.frame} with params {h.param1:g}, {h.param2:g}, "
@@ -325,10 +321,10 @@ def plan_document(items: Sequence[MissionItem]) -> dict[str, Any]:
         "geoFence": {"circles": [], "polygons": [], "version": 2},
         "groundStation": "QGroundControl",
         "mission": {
-            "firmwareType": MAV_AUTOPILOT_ARDUPILOTMEGA,
+            "firmwareType": MavAutopilot.ARDUPILOTMEGA,
             "items": entries,
             "plannedHomePosition": home,
-            "vehicleType": MAV_TYPE_SUBMARINE,
+            "vehicleType": MavType.SUBMARINE,
             "version": MISSION_VERSION,
         },
         "rallyPoints": {"points": [], "version": 2},
