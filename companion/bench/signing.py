@@ -24,13 +24,14 @@ from typing import Any
 
 from companion.link import mavlink
 from companion.link.mavlink import Endpoint, Message, mav
+from companion.protocol.enums import Mode
 
 WAIT_S = 0.6  # how long an answer may take on loopback before a command counts as unanswered
 
 
 def _commands(enc, target: tuple[int, int], value: float) -> list[tuple[str, Message, Callable[[Message], bool]]]:
     """(name, message, is-its-answer) for each kind of command that changes something."""
-    mode = (mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 19)
+    mode = (mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, Mode.MANUAL)
 
     def ack(cmd: int) -> Callable[[Message], bool]:
         return lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd

@@ -572,9 +572,11 @@ def finite(*values: float) -> bool:
     return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
 
 
-def statustext(ep: Endpoint, text: str, severity: int = mav.MAV_SEVERITY_INFO) -> Message:
-    """One STATUSTEXT (the first 50 characters); :func:`statustext_chunks` for longer texts."""
-    return ep.encoder.statustext_encode(severity, text[:50].encode("ascii", "replace"))
+def statustext(ep: Endpoint | mav.MAVLink, text: str, severity: int = mav.MAV_SEVERITY_INFO) -> Message:
+    """One STATUSTEXT (the first 50 characters), from an endpoint (its ``encoder``) or an :func:`encoder`
+    itself; :func:`statustext_chunks` for longer texts."""
+    enc = getattr(ep, "encoder", ep)
+    return enc.statustext_encode(severity, text[:50].encode("ascii", "replace"))
 
 
 _chunk_ids = iter(range(1, 1 << 62))

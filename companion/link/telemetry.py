@@ -16,20 +16,19 @@ from dataclasses import dataclass
 from typing import Any
 
 from companion.link import mavlink
-from companion.link.mavlink import Message, mav
+from companion.link.mavlink import Message, mav, statustext
+from companion.protocol.enums import Mode
 
 RECORD_NAME = "nmpc_tick"
 RECORD_ARRAY_ID = 1
 DATA_LEN = 58
-#: ArduSub's custom mode number for MANUAL, the mode the companion flies in.
-ARDUSUB_MANUAL = 19
 
 #: data[] layout: name -> (first index, length).
 FIELDS: dict[str, tuple[int, int]] = {
     "t": (0, 1),           # vehicle time [s]
     "phase": (1, 1),       # phase index, -1 the hold before the first phase
     "item": (2, 1),        # mission item sequence number in progress, -1 none
-    "mode": (3, 1),        # ArduSub custom mode the companion is in (19 MANUAL)
+    "mode": (3, 1),        # ArduSub custom mode the companion is in (protocol.enums.Mode)
     "x": (4, 8),           # state x y z psi u v w r
     "ref": (12, 8),        # reference now, same order
     "tau": (20, 4),        # commanded thrust X Y Z [N], N [N m], as sent (quantised if known)
@@ -150,11 +149,6 @@ def phase_event_text(index: int, name: str, kind: str, t: float, reason: str = "
     return text, mav.MAV_SEVERITY_WARNING if kind == "failed" else mav.MAV_SEVERITY_INFO
 
 
-def statustext(encoder_or_endpoint, text: str, severity: int = mav.MAV_SEVERITY_INFO) -> Message:
-    """STATUSTEXT with the text cut to the field's 50 characters."""
-    return _encoder(encoder_or_endpoint).statustext_encode(severity, text[:50].encode("ascii", "replace"))
-
-
 @dataclass(frozen=True)
 class PhaseText:
     index: int  # -1 the hold
@@ -187,7 +181,7 @@ class TlogRecorder:
     starts at ``epoch_s`` (seconds since the epoch; default now) and runs with the vehicle's time."""
 
     def __init__(self, writer: mavlink.TlogWriter, system_id: int = 1, component_id: int = 1,
-                 epoch_s: float | None = None, mode: int = ARDUSUB_MANUAL) -> None:
+                 epoch_s: float | None = None, mode: int = Mode.MANUAL) -> None:
         import time
 
         self.writer = writer
