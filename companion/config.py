@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.core.mission import Mission
-from companion.core.nmpc import MAX_INPUT_DELAY_S, NMPCSettings
+from companion.core.nmpc import FORMULATIONS, MAX_INPUT_DELAY_S, NMPCSettings
 from companion.core.qp import check_backend
 from companion.core.references import SetpointSpec, TrajectorySpec
 from companion.core.schema import ConfigError, Section
@@ -16,6 +16,9 @@ from companion.core.vehicle import VehicleParams
 
 #: The repository's config/ folder (also used when the package is installed in editable mode).
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
+#: The longest prediction horizon N accepted, from controller.toml, ``--set`` and NMPC_HORIZON alike: the
+#: longest that `companion bench mpc` measures (docs/performance.md); beyond it the tick time is unknown.
+MAX_HORIZON = 160
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
@@ -176,7 +179,7 @@ def load_controller(model: str, path: str | Path | None = None, vehicle: Vehicle
         return getattr(sec, reader)(name, *args, **kw)
 
     fields = dict(
-        horizon=pick("horizon", "integer", minimum=1, maximum=400),
+        horizon=pick("horizon", "integer", minimum=1, maximum=MAX_HORIZON),
         q_diag=pick("q_diag", "vector", 8, nonnegative=True),
         r_trajectory=pick("r_trajectory", "number", positive=True),
         r_setpoint=pick("r_setpoint", "number", positive=True),
@@ -191,7 +194,7 @@ def load_controller(model: str, path: str | Path | None = None, vehicle: Vehicle
         velocity_margin=pick("velocity_margin", "vector", 4, nonnegative=True),
         underactuated_velocity_margin=pick("underactuated_velocity_margin", "vector", 4, nonnegative=True),
         qp_backend=pick("qp_backend", "string"),
-        formulation=pick("formulation", "string", "condensed", choices=("condensed", "sparse")),
+        formulation=pick("formulation", "string", "condensed", choices=FORMULATIONS),
         input_delay_s=pick("input_delay_s", "number", 0.0, nonnegative=True, maximum=MAX_INPUT_DELAY_S),
     )
     given.done()
