@@ -131,8 +131,7 @@ def _print_summary(s: dict) -> None:
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from companion.config import parse_overrides
-    from companion.sim import parse_fault, simulate, write_log
-    from sitl.mismatch import PlantSpec
+    from companion.sim import PlantSpec, parse_fault, simulate, write_log  # the plant type simulate() takes
 
     def progress(t: float, phase: str) -> None:
         if not args.json:
