@@ -5,14 +5,16 @@ without the enum's prefix: ``MavFrame.LOCAL_NED`` is ``MAV_FRAME_LOCAL_NED``, ``
 ArduSub's ``SUB_MODE_MANUAL``. :data:`MAVLINK_ENUMS` says which enum each class mirrors, and
 tests/test_protocol.py checks every member against pymavlink's dialect (this module does not import
 it). Being ``IntEnum`` / ``IntFlag``, members are plain ints on the wire, in JSON and in f-strings
-(``f"{Mode.MANUAL}"`` is ``19``; ``Mode.MANUAL.name`` is ``MANUAL``).
+(``f"{Mode.MANUAL}"`` is ``19``; ``Mode.MANUAL.name`` is ``MANUAL``). Each is ``@unique``: a mistyped
+number that repeats another is an error at import, not a silent alias.
 """
 
 from __future__ import annotations
 
-from enum import IntEnum, IntFlag
+from enum import IntEnum, IntFlag, unique
 
 
+@unique
 class Mode(IntEnum):
     """ArduSub's flight modes (SUB_MODE, HEARTBEAT's ``custom_mode``) that the companion has."""
 
@@ -23,6 +25,7 @@ class Mode(IntEnum):
     MANUAL = 19    # idle, neutral thrust; the mode the companion puts the vehicle in to fly it
 
 
+@unique
 class MavModeFlag(IntFlag):
     """MAV_MODE_FLAG: HEARTBEAT's ``base_mode`` bits (and DO_SET_MODE's param1)."""
 
@@ -30,18 +33,21 @@ class MavModeFlag(IntFlag):
     SAFETY_ARMED = 128
 
 
+@unique
 class MavType(IntEnum):
     """MAV_TYPE (HEARTBEAT's ``type``)."""
 
     SUBMARINE = 12
 
 
+@unique
 class MavAutopilot(IntEnum):
     """MAV_AUTOPILOT (HEARTBEAT's ``autopilot``)."""
 
     ARDUPILOTMEGA = 3
 
 
+@unique
 class MavFrame(IntEnum):
     """MAV_FRAME: mission items' and setpoints' coordinate frames."""
 
@@ -54,6 +60,7 @@ class MavFrame(IntEnum):
     LOCAL_OFFSET_NED = 7         # north, east, down [m] from the vehicle
 
 
+@unique
 class MavCmd(IntEnum):
     """MAV_CMD: mission items and commands (COMMAND_LONG / COMMAND_INT)."""
 
@@ -72,6 +79,7 @@ class MavCmd(IntEnum):
     REQUEST_AUTOPILOT_CAPABILITIES = 520
 
 
+@unique
 class MavResult(IntEnum):
     """MAV_RESULT: COMMAND_ACK's ``result``."""
 
@@ -83,6 +91,7 @@ class MavResult(IntEnum):
     IN_PROGRESS = 5
 
 
+@unique
 class MavMissionResult(IntEnum):
     """MAV_MISSION_RESULT: MISSION_ACK's ``type``."""
 
@@ -104,6 +113,7 @@ class MavMissionResult(IntEnum):
     OPERATION_CANCELLED = 15
 
 
+@unique
 class MissionState(IntEnum):
     """MISSION_STATE: MISSION_CURRENT's ``mission_state``."""
 
@@ -115,6 +125,7 @@ class MissionState(IntEnum):
     COMPLETE = 5
 
 
+@unique
 class PositionTargetTypemask(IntFlag):
     """POSITION_TARGET_TYPEMASK: which fields of a SET_POSITION_TARGET_* to ignore."""
 
@@ -132,6 +143,7 @@ class PositionTargetTypemask(IntFlag):
     YAW_RATE_IGNORE = 2048
 
 
+@unique
 class MsgId(IntEnum):
     """Message ids the project names by number: ESC_INFO and ESC_STATUS, which the PyPI release of
     pymavlink leaves out (companion/link/esc_messages_gen.py, generated from esc_messages.xml)."""
