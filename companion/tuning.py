@@ -13,12 +13,17 @@ from dataclasses import dataclass, replace
 
 from companion.core.nmpc import MAX_INPUT_DELAY_S, NMPCSettings
 from companion.core.plan import PlanLimits
-from companion.core.qp import controller_backends
-from companion.link.output import OUTPUTS
+from companion.link.output import OUTPUTS, TRANSPORT_TABLE, transport, transport_by_number
+from companion.link.output import numbered as numbered_transports
 from companion.link.params import ParamSpec, ParamTable
+from companion.solvers import registry as qp_registry
 
 FORMULATIONS = ("condensed", "sparse")
 TRANSPORTS = tuple(OUTPUTS)
+#: NMPC_QP and OUT_TRANSPORT are the backends' and transports' fixed numbers (their registries), not
+#: indices into what is installed: a saved value means the same backend on any install.
+QP_NUMBER_MAX = max(b.number for b in qp_registry.CATALOGUE)
+TRANSPORT_NUMBERS = tuple(t.number for t in TRANSPORT_TABLE)
 
 
 @dataclass(frozen=True)
@@ -37,8 +42,6 @@ class Tunables:
 def param_specs(t: Tunables, speed_max: float, missions: list[str]) -> list[ParamSpec]:
     """The parameter table for ``t`` (its values are the defaults)."""
     n = t.nmpc
-    backends = controller_backends()
-    qp_index = backends.index(n.qp_backend) if n.qp_backend in backends else 0
     return [
         ParamSpec("NMPC_HORIZON", n.horizon, 1, 160, True, "prediction horizon N [steps of T]"),
         ParamSpec("NMPC_Q_POS", n.q_diag[0], 0.0, 1e4, description="Q weight on x, y, z"),
@@ -46,8 +49,8 @@ def param_specs(t: Tunables, speed_max: float, missions: list[str]) -> list[Para
         ParamSpec("NMPC_Q_VEL", n.q_diag[4], 0.0, 1e4, description="Q weight on u, v, w, r"),
         ParamSpec("NMPC_R_TRAJ", n.r_trajectory, 1e-9, 10.0, description="R weight, trajectory phases"),
         ParamSpec("NMPC_R_SETPT", n.r_setpoint, 1e-9, 10.0, description="R weight, set-point phases"),
-        ParamSpec("NMPC_QP", qp_index, 0, len(backends) - 1, True,
-                  "QP backend: " + ", ".join(f"{i} {b}" for i, b in enumerate(backends))),
+        ParamSpec("NMPC_QP", qp_registry.number(n.qp_backend), 0, QP_NUMBER_MAX, True,
+                  "QP backend by number (installed: " + qp_registry.numbered() + "; an uninstalled one is refused)"),
         ParamSpec("NMPC_FORM", FORMULATIONS.index(n.formulation), 0, 1, True, "QP form: 0 condensed, 1 sparse"),
         ParamSpec("NMPC_MAX_IT", n.max_iterations, 1, 50, True, "SQP iterations per tick at most"),
         ParamSpec("NMPC_EPS", n.eps, 1e-6, 0.1, description="SQP step tolerance (fraction of tau_max)"),
@@ -57,8 +60,8 @@ def param_specs(t: Tunables, speed_max: float, missions: list[str]) -> list[Para
                   description="state sample to command acting [s]: plan from the state predicted there"),
         ParamSpec("FS_STATE_TMO", t.state_timeout_s, 0.1, 30.0, description="no state this long: neutral [s]"),
         ParamSpec("FS_DEADLINE", t.deadline_fraction, 0.05, 1.0, description="solve deadline, fraction of T"),
-        ParamSpec("OUT_TRANSPORT", TRANSPORTS.index(t.transport), 0, len(TRANSPORTS) - 1, True,
-                  "thrust out: " + ", ".join(f"{i} {n}" for i, n in enumerate(TRANSPORTS))),
+        ParamSpec("OUT_TRANSPORT", transport(t.transport).number, 0, max(TRANSPORT_NUMBERS), True,
+                  "thrust out: " + numbered_transports(), choices=TRANSPORT_NUMBERS),
         ParamSpec("MIS_SPEED", t.limits.speed, 0.05, speed_max, description="default path speed [m/s]"),
         ParamSpec("MIS_ACCEL", t.limits.accel, 0.005, 0.5, description="path acceleration [m/s^2]"),
         ParamSpec("MIS_ACC_RAD", t.limits.acceptance_m, 0.05, 20.0,
@@ -76,14 +79,13 @@ def apply(values: dict[str, float], t: Tunables) -> Tunables:
     q[0:3] = [values["NMPC_Q_POS"]] * 3
     q[3] = values["NMPC_Q_YAW"]
     q[4:8] = [values["NMPC_Q_VEL"]] * 4
-    backends = controller_backends()
     nmpc = replace(
         n,
         horizon=int(values["NMPC_HORIZON"]),
         q_diag=tuple(q),
         r_trajectory=values["NMPC_R_TRAJ"],
         r_setpoint=values["NMPC_R_SETPT"],
-        qp_backend=backends[int(values["NMPC_QP"])],
+        qp_backend=qp_registry.by_number(values["NMPC_QP"]),
         formulation=FORMULATIONS[int(values["NMPC_FORM"])],
         max_iterations=int(values["NMPC_MAX_IT"]),
         eps=values["NMPC_EPS"],
@@ -94,7 +96,7 @@ def apply(values: dict[str, float], t: Tunables) -> Tunables:
     limits = replace(t.limits, speed=values["MIS_SPEED"], accel=values["MIS_ACCEL"],
                      acceptance_m=values["MIS_ACC_RAD"])
     return replace(t, nmpc=nmpc, limits=limits, state_timeout_s=values["FS_STATE_TMO"],
-                   deadline_fraction=values["FS_DEADLINE"], transport=TRANSPORTS[int(values["OUT_TRANSPORT"])],
+                   deadline_fraction=values["FS_DEADLINE"], transport=transport_by_number(values["OUT_TRANSPORT"]).name,
                    stream_stale_s=values["SP_STALE_S"], mission_file=int(values["MIS_FILE"]))
 
 

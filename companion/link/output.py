@@ -4,13 +4,18 @@ Each transport takes the force tau (4,) [N, N, N, N m], encodes it in its messag
 :mod:`companion.link.thrust`) and sends it; :meth:`Output.applied` says what the vehicle will apply
 after the encoding's quantisation, so the logs show the thrust actually commanded.
 
-To add one: write a class with ``send``, ``applied`` and ``close`` and register a factory in
-:data:`OUTPUTS` (docs/transports.md).
+:data:`TRANSPORT_TABLE` is the registry: each transport once, with its name, its fixed number (the
+ground station's ``OUT_TRANSPORT``; never reused, so a saved value keeps its meaning), its encoding
+(quantisation included) and its factory. To add one: write a class with ``send``, ``applied`` and
+``close`` and an entry with the next free number (docs/transports.md); the parameter table, the
+configuration's choices and :func:`make_output` read it from here.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -96,27 +101,100 @@ class CanCommandOutput:
         self.out.close()
 
 
+#: ``factory(ep, target, full_scale, can_settings, dither) -> Output``.
 OutputFactory = Callable[..., Output]
-OUTPUTS: dict[str, str] = {
-    "rc_override": "RC_CHANNELS_OVERRIDE (ArduSub MANUAL mode)",
-    "manual_control": "MANUAL_CONTROL (ArduSub MANUAL mode)",
-    "can_array": "DroneCAN uavcan.equipment.actuator.ArrayCommand, force per axis",
-    "can_raw": "DroneCAN uavcan.equipment.esc.RawCommand, normalised per axis",
-}
+
+
+def _mavlink(cls) -> OutputFactory:
+    def factory(ep: Endpoint, target: tuple[int, int], full_scale: np.ndarray, can_settings=None,
+                dither: bool = True) -> Output:
+        return cls(ep, target, full_scale, dither)
+    return factory
+
+
+def _can(kind: str) -> OutputFactory:
+    def factory(ep: Endpoint, target: tuple[int, int], full_scale: np.ndarray, can_settings=None,
+                dither: bool = True) -> Output:
+        from dataclasses import replace
+
+        from companion.link.can import CanSettings
+
+        return CanCommandOutput(replace(can_settings or CanSettings(), kind=kind), full_scale)
+    return factory
+
+
+@dataclass(frozen=True)
+class Transport:
+    """One output transport.
+
+    Attributes:
+        name: what it is asked for by (``[output] transport``, ``--transport``).
+        number: its ``OUT_TRANSPORT`` value: fixed, never reused.
+        description: what it sends, in a few words.
+        encoding: the name of its thrust encoding (:data:`companion.link.thrust.ENCODING_TABLE`: how a
+            force becomes wire values and what the vehicle makes of them).
+        factory: builds the :class:`Output`.
+    """
+
+    name: str
+    number: int
+    description: str
+    encoding: str
+    factory: OutputFactory
+
+    @property
+    def codec(self) -> thrust.Encoding:
+        return thrust.encoding_by_name(self.encoding)
+
+    def quantisation(self, full_scale: np.ndarray) -> list[float]:
+        """The force of one step of its encoding, per axis [N, N, N, N m]."""
+        return self.codec.step(full_scale).tolist()
+
+    def applied(self, tau: np.ndarray, full_scale: np.ndarray) -> np.ndarray:
+        """The force the vehicle applies for ``tau`` sent this way (quantised, saturated)."""
+        return thrust.round_trip(tau, self.encoding, full_scale)
+
+
+#: Every transport, by number.
+TRANSPORT_TABLE: tuple[Transport, ...] = (
+    Transport("rc_override", 0, "RC_CHANNELS_OVERRIDE (ArduSub MANUAL mode)", "rc_override",
+              _mavlink(RcOverrideOutput)),
+    Transport("manual_control", 1, "MANUAL_CONTROL (ArduSub MANUAL mode)", "manual_control",
+              _mavlink(ManualControlOutput)),
+    Transport("can_array", 2, "DroneCAN uavcan.equipment.actuator.ArrayCommand, force per axis", "can_array",
+              _can("array")),
+    Transport("can_raw", 3, "DroneCAN uavcan.equipment.esc.RawCommand, normalised per axis", "can_raw",
+              _can("raw")),
+)
+_BY_NAME = {t.name: t for t in TRANSPORT_TABLE}
+_BY_NUMBER = {t.number: t for t in TRANSPORT_TABLE}
+assert len(_BY_NUMBER) == len(TRANSPORT_TABLE), "a transport number is used twice"
+#: name -> description, by number (the names are the configuration's choices).
+OUTPUTS: dict[str, str] = {t.name: t.description for t in TRANSPORT_TABLE}
+
+
+def transport(name: str) -> Transport:
+    """The transport ``name``; an unknown name is an error that lists the known ones."""
+    t = _BY_NAME.get(name)
+    if t is None:
+        raise ValueError(f"unknown output transport {name!r}; known: {', '.join(OUTPUTS)}")
+    return t
+
+
+def transport_by_number(n: float) -> Transport:
+    """The transport numbered ``n`` (``OUT_TRANSPORT``); ValueError listing the numbers."""
+    t = _BY_NUMBER.get(int(n)) if math.isfinite(n) and n == int(n) else None
+    if t is None:
+        raise ValueError(f"no output transport has number {n:g}; known: {numbered()}")
+    return t
+
+
+def numbered() -> str:
+    """``"0 rc_override, 1 manual_control, ..."``."""
+    return ", ".join(f"{t.number} {t.name}" for t in TRANSPORT_TABLE)
 
 
 def make_output(name: str, ep: Endpoint, target: tuple[int, int], full_scale: np.ndarray, can_settings=None,
                 dither: bool = True) -> Output:
     """The transport ``name``; an unknown name is an error that lists the known ones."""
-    if name == "rc_override":
-        return RcOverrideOutput(ep, target, full_scale, dither)
-    if name == "manual_control":
-        return ManualControlOutput(ep, target, full_scale, dither)
-    if name in ("can_array", "can_raw"):
-        from dataclasses import replace
-
-        from companion.link.can import CanSettings
-
-        settings = replace(can_settings or CanSettings(), kind=name[4:])
-        return CanCommandOutput(settings, full_scale)
-    raise ValueError(f"unknown output transport {name!r}; known: {', '.join(OUTPUTS)}")
+    return transport(name).factory(ep, target, full_scale, can_settings, dither)

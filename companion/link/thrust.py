@@ -18,6 +18,9 @@ an out-of-range command.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
+
 import numpy as np
 
 PWM_NEUTRAL = 1500
@@ -98,37 +101,72 @@ def from_raw_command(cmd: list[int]) -> np.ndarray:
     return out
 
 
+@dataclass(frozen=True)
+class Encoding:
+    """One thrust encoding: what carries it and what the vehicle makes of a demand sent with it.
+
+    Attributes:
+        name: the encoding's (and its output transport's) name.
+        carrier: the MAVLink message or DroneCAN type that carries it.
+        steps: quantisation steps per unit of normalised demand (one step is ``full_scale / steps``).
+        back: ``back(n, full_scale)``: the force the vehicle applies for the normalised demand n
+            (quantised, saturated).
+        decode: ``decode(msg, previous)``: the normalised demand in a received message (MAVLink ones:
+            the attributes pymavlink gives it), or None where it is not a MAVLink message.
+    """
+
+    name: str
+    carrier: str
+    steps: float
+    back: Callable[[np.ndarray, np.ndarray], np.ndarray]
+    decode: Callable[[object, np.ndarray], np.ndarray] | None = None
+
+    def step(self, full_scale: np.ndarray) -> np.ndarray:
+        """The force of one step, per axis [N, N, N, N m]."""
+        return np.asarray(full_scale, dtype=float) / self.steps
+
+
+def _rc_decode(msg, previous: np.ndarray) -> np.ndarray:
+    return from_rc_channels([getattr(msg, f"chan{i}_raw") for i in range(1, 19)], previous)
+
+
+#: Every encoding, in the order of the output transports' numbers.
+ENCODING_TABLE: dict[str, Encoding] = {e.name: e for e in (
+    Encoding("rc_override", "RC_CHANNELS_OVERRIDE", PWM_SPAN,
+             lambda n, fs: denormalise(from_rc_channels(to_rc_channels(n), np.zeros(4)), fs), _rc_decode),
+    Encoding("manual_control", "MANUAL_CONTROL", MANUAL_SPAN,
+             lambda n, fs: denormalise(from_manual_control(*to_manual_control(n)), fs),
+             lambda msg, previous: from_manual_control(msg.x, msg.y, msg.z, msg.r)),
+    # float16: 11 significant bits, worst case at full scale
+    Encoding("can_array", "uavcan.equipment.actuator.ArrayCommand", 2.0**11,
+             lambda n, fs: (n * fs).astype(np.float16).astype(float)),
+    Encoding("can_raw", "uavcan.equipment.esc.RawCommand", RAW_SPAN,
+             lambda n, fs: denormalise(from_raw_command(to_raw_command(n)), fs)),
+)}
+#: MAVLink message type -> its encoding (what the SITL decodes).
+BY_MESSAGE: dict[str, Encoding] = {e.carrier: e for e in ENCODING_TABLE.values() if e.decode is not None}
+ENCODINGS = ("none", *ENCODING_TABLE)
+
+
+def encoding_by_name(name: str) -> Encoding:
+    """The encoding ``name``; ValueError listing the known ones."""
+    enc = ENCODING_TABLE.get(name)
+    if enc is None:
+        raise ValueError(f"unknown encoding {name!r}; known: {', '.join(ENCODINGS)}")
+    return enc
+
+
 def quantisation(full_scale: np.ndarray) -> dict[str, list[float]]:
     """The force of one step of each encoding, per axis [N, N, N, N m]."""
-    fs = np.asarray(full_scale, dtype=float)
-    return {
-        "rc_override": (fs / PWM_SPAN).tolist(),
-        "manual_control": (fs / MANUAL_SPAN).tolist(),
-        "can_raw": (fs / RAW_SPAN).tolist(),
-        "can_array": (fs * 2.0**-11).tolist(),  # float16: 11 significant bits, worst case at full scale
-    }
-
-
-ENCODINGS = ("none", "rc_override", "manual_control", "can_array", "can_raw")
+    return {name: enc.step(full_scale).tolist() for name, enc in ENCODING_TABLE.items()}
 
 
 def round_trip(tau: np.ndarray, encoding: str, full_scale: np.ndarray) -> np.ndarray:
     """The force the vehicle applies for ``tau`` sent with ``encoding`` (quantised, saturated)."""
-    fs = np.asarray(full_scale, dtype=float)
     if encoding == "none":
         return np.asarray(tau, dtype=float)
-    n = normalise(tau, fs)
-    if encoding == "rc_override":
-        back = from_rc_channels(to_rc_channels(n), np.zeros(4))
-    elif encoding == "manual_control":
-        back = from_manual_control(*to_manual_control(n))
-    elif encoding == "can_raw":
-        back = from_raw_command(to_raw_command(n))
-    elif encoding == "can_array":
-        return (n * fs).astype(np.float16).astype(float)
-    else:
-        raise ValueError(f"unknown encoding {encoding!r}; known: {', '.join(ENCODINGS)}")
-    return denormalise(back, fs)
+    fs = np.asarray(full_scale, dtype=float)
+    return encoding_by_name(encoding).back(normalise(tau, fs), fs)
 
 
 class ErrorFeedback:

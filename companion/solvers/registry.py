@@ -17,6 +17,7 @@ parameter table, the contract tests and ``bench mpc``.
 from __future__ import annotations
 
 import importlib
+import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -181,7 +182,7 @@ def number(name: str) -> int:
 
 def by_number(n: int) -> str:
     """The installed backend numbered ``n``; ValueError saying why not (unknown, or not installed)."""
-    spec = _BY_NUMBER.get(int(n)) if float(n) == int(n) else None
+    spec = _BY_NUMBER.get(int(n)) if math.isfinite(n) and n == int(n) else None
     if spec is None:
         raise ValueError(f"no QP backend has number {n:g}; installed: {numbered()}")
     if _entry(spec.name) is None:
