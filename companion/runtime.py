@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import math
-import socket
 import sys
 import threading
 import time
@@ -45,6 +44,7 @@ from companion.app.ground import (
     GroundLink,
     position_target_message,
 )
+from companion.app.vehicle import StateSample, VehicleLink
 from companion.core.autopilot import Autopilot
 from companion.core.mission import Mission
 from companion.core.plan import MissionItem, Origin, PlanError, PlanLimits, check_item, compile_items
@@ -52,55 +52,14 @@ from companion.core.qp import available_backends
 from companion.core.references import SetpointSpec, StreamSpec, TrajectoryStream
 from companion.core.schema import ConfigError
 from companion.link import commands, mavlink
-from companion.link.mavlink import Endpoint, Received, mav
+from companion.link.mavlink import Endpoint, mav
 from companion.link.missions import item_from_json, item_to_json
 from companion.link.output import Output, make_output
 from companion.link.telemetry import phase_event_text, tick_record
-from companion.link.timesync import RoundTrip
 from companion.persist import atomic_write_json, load_json
 from companion.tuning import Tunables, apply, make_table
 
 MANUAL_MODE = 19
-FAILURE_MASK = 0xFFFF  # any ESC failure flag takes the axis out
-
-
-@dataclass
-class StateSample:
-    t: float  # vehicle time [s]
-    x: np.ndarray  # (8,)
-    rx_time: float  # when it arrived (time.monotonic) [s]
-
-
-class StateAssembler:
-    """ODOMETRY -> a sample; or LOCAL_POSITION_NED + ATTITUDE of the same time_boot_ms -> a sample."""
-
-    def __init__(self, source: str) -> None:
-        self.source = source
-        self._att: tuple[int, float, float] | None = None  # (time_boot_ms, yaw, yawspeed)
-
-    def take(self, rx: Received) -> StateSample | None:
-        msg = rx.msg
-        kind = msg.get_type()
-        if self.source == "odometry":
-            if kind != "ODOMETRY":
-                return None
-            if msg.child_frame_id != mav.MAV_FRAME_BODY_FRD or msg.frame_id not in (
-                    mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_LOCAL_FRD):
-                raise ValueError(f"ODOMETRY frames {msg.frame_id}/{msg.child_frame_id}: need LOCAL_NED/BODY_FRD")
-            qw, qx, qy, qz = msg.q
-            yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-            x = np.array([msg.x, msg.y, msg.z, yaw, msg.vx, msg.vy, msg.vz, msg.yawspeed], dtype=float)
-            return StateSample(msg.time_usec * 1e-6, x, rx.rx_time)
-        if kind == "ATTITUDE":
-            self._att = (int(msg.time_boot_ms), float(msg.yaw), float(msg.yawspeed))
-            return None
-        if kind != "LOCAL_POSITION_NED" or self._att is None or self._att[0] != msg.time_boot_ms:
-            return None
-        _, yaw, r = self._att
-        c, s = math.cos(yaw), math.sin(yaw)
-        u, v = c * msg.vx + s * msg.vy, -s * msg.vx + c * msg.vy
-        x = np.array([msg.x, msg.y, msg.z, yaw, u, v, msg.vz, r], dtype=float)
-        return StateSample(msg.time_boot_ms * 1e-3, x, rx.rx_time)
 
 
 @dataclass
@@ -121,21 +80,6 @@ class Counters:
     solver_failures: int = 0
     safe_mode_events: int = 0
 
-#: A sample at most this much older than the newest is a duplicate or reordered one: dropped quietly [s].
-LATE_SAMPLE_S = 0.5
-#: A vehicle clock that jumps back by more than this, to near zero, is a vehicle that restarted [s].
-RESTART_JUMP_S = 2.0
-RESTART_NEAR_ZERO_S = 30.0
-#: Timed messages in a row from the new base that confirm a restart (one odd message is not one).
-RESTART_CONFIRM = 3
-#: ... and whose clock spans at least this long [s] of its own time, with a disarmed heartbeat since.
-RESTART_EVIDENCE_S = 1.0
-#: A change of the armed state in the vehicle's heartbeats is believed after this many in a row, over
-#: at least this long [s] (its heartbeat is 1 Hz).
-#: ... the disarmed heartbeat may come this long [s] before the new clock's first message.
-RESTART_HEARTBEAT_LEAD_S = 2.0
-ARMED_PERSIST = 2
-ARMED_PERSIST_S = 0.8
 #: The input-delay hint (measured round trip + solve against NMPC_DELAY) at most this often [s].
 DELAY_HINT_PERIOD_S = 60.0
 #: Consecutive ticks without a usable solve before the QP backend is swapped, then before safe mode.
@@ -182,35 +126,19 @@ class Companion:
         self.vehicle = (cfg.vehicle_system_id, cfg.vehicle_component_id)
         self.full_scale = full_scale
         self.output: Output = make_output(cfg.transport, self.ep, self.vehicle, full_scale, cfg.can, cfg.dither)
-        self.assembler = StateAssembler(cfg.state_source)
         self.counters = Counters()
         self.log = log
         self.progress = progress
         self.events: list[dict[str, Any]] = []
         self._bound_told = 0  # axes whose disturbance estimate at its bound was announced (bits)
         self._stop = threading.Event()
-        self._lock = threading.Lock()
-        self._new_state = threading.Event()
-        self._latest: StateSample | None = None
-        self._last_state: StateSample | None = None
-        self._bad_pending: str | None = None
-        self._last_sample_t = -math.inf
-        self._rate = 1.0  # vehicle seconds per wall second (a SITL may run faster than real time)
-        # TIMESYNC round trips to the vehicle (real time only: in lockstep wall time says nothing).
-        self.round_trip = RoundTrip()
+        self.link = VehicleLink(cfg, self.ep, self.counters, self, self.T, self._stop,
+                                relay=lambda rx: self.gcs.relay(rx) if self.gcs is not None else None,
+                                on_restart=self._vehicle_restarted, on_disarmed=self._vehicle_disarmed,
+                                want_origin=cfg.gcs.enabled)
         self._solve_s = 0.0  # a running mean of the solve time, for the input-delay hint
         self._delay_hint_at = -math.inf
-        self._acks: dict[int, int] = {}
-        self._ack_cv = threading.Condition(self._lock)
-        self.vehicle_heartbeat: float | None = None
-        self.vehicle_seen: float | None = None
-        self.vehicle_armed = False
-        self._armed_seen = False
-        self._armed_candidate: tuple[bool, float, int] | None = None  # (armed, first wall, heartbeats)
-        self.vehicle_mode: int | None = None
         self.exit_reason: str | None = None  # why a --start run ended without completing
-        self.origin: Origin | None = None
-        self._failed_reported: frozenset[int] = frozenset()
         self._threads: list[threading.Thread] = []
         self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="nmpc")
         self.completed = False
@@ -221,17 +149,6 @@ class Companion:
         self._plan_age = 0
         self.failsafe: str | None = None
         self.ready = False  # the vehicle found and its streams requested
-        self._clock_reset = threading.Event()
-        self._vehicle_clock = -math.inf  # the latest time any of the vehicle's timed messages carried
-        self._vehicle_clock_wall = 0.0
-        self._restart_candidate: tuple[float, float, float, int] | None = None  # (first t, last t, wall, n)
-        self._restart_wall0 = 0.0  # when the candidate began (wall)
-        self._disarmed_heartbeat = -math.inf  # when the vehicle's last disarmed heartbeat arrived (wall)
-        host, port = cfg.vehicle_address
-        try:
-            self._vehicle_addr = (socket.gethostbyname(host), port)
-        except OSError:
-            self._vehicle_addr = (host, port)
         self._bad_ticks = 0  # consecutive ticks without a usable solve
         self.safe_mode: str | None = None
         self._backend_swapped = False
@@ -264,6 +181,62 @@ class Companion:
         self.table.on_change = self._param_changed
         self.gcs: GroundLink | None = GroundLink(self, cfg.gcs, self.tlog) if cfg.gcs.enabled else None
         self._load_mission()
+
+    # ----- the vehicle, as its link sees it (app/vehicle.py) -------------------------------------------
+    @property
+    def vehicle_armed(self) -> bool:
+        return self.link.vehicle_armed
+
+    @property
+    def vehicle_seen(self) -> float | None:
+        return self.link.vehicle_seen
+
+    @property
+    def vehicle_heartbeat(self) -> float | None:
+        return self.link.vehicle_heartbeat
+
+    @property
+    def vehicle_mode(self) -> int | None:
+        return self.link.vehicle_mode
+
+    @property
+    def origin(self) -> Origin | None:
+        return self.link.origin
+
+    @origin.setter
+    def origin(self, value: Origin | None) -> None:
+        self.link.origin = value
+
+    @property
+    def round_trip(self):
+        return self.link.round_trip
+
+    def position(self) -> np.ndarray | None:
+        return self.link.position()
+
+    def vehicle_clock_ns(self) -> int:
+        return self.link.vehicle_clock_ns()
+
+    def wait_for_vehicle(self, timeout_s: float) -> bool:
+        return self.link.wait_for_vehicle(timeout_s)
+
+    def command(self, command: int, *params: float, retries: int | None = None) -> int | None:
+        return self.link.command(command, *params, retries=retries)
+
+    def _vehicle_restarted(self, last: float, t_new: float) -> None:
+        """The link saw the vehicle restart (its clock back near zero, disarmed): the controller goes
+        idle (MANUAL) and the mission keeps its progress (AUTO, once re-armed, resumes it)."""
+        self.statustext(f"vehicle restarted (clock {last:.1f} s -> {t_new:.1f} s): MANUAL; AUTO resumes "
+                        f"the mission", mav.MAV_SEVERITY_CRITICAL)
+        if self.mode != MODE_MANUAL:
+            self._set_mode(MODE_MANUAL, None)
+        if self.exit_on_complete and not self.finished:
+            self.exit_reason = "the vehicle restarted (disarmed): the --start mission cannot resume"
+
+    def _vehicle_disarmed(self) -> None:
+        """The vehicle's heartbeats say it disarmed itself (an ArduSub failsafe, a pilot)."""
+        if self.exit_on_complete and not self.finished:
+            self.exit_reason = "the vehicle disarmed itself: the mission cannot complete"
 
     # ----- persistence ---------------------------------------------------------------------------------
     def _state_path(self, name: str) -> Path | None:
@@ -349,7 +322,7 @@ class Companion:
 
     # ----- threads ---------------------------------------------------------------------------------
     def start(self) -> None:
-        targets = [(self._reader, "mavlink-reader"), (self._heartbeat, "heartbeat")]
+        targets = [(self.link.reader, "mavlink-reader"), (self._heartbeat, "heartbeat")]
         if self.gcs is not None:
             targets.append((self._gcs_reader, "gcs-reader"))
         for target, name in targets:
@@ -378,204 +351,15 @@ class Companion:
                     self._note(f"gcs heartbeat: {exc!r}")
             self._stop.wait(1.0)
 
-    def _reader(self) -> None:
-        while not self._stop.is_set():
-            for rx in self.ep.poll(0.05):
-                try:
-                    self._on_message(rx)
-                except Exception as exc:  # noqa: BLE001 - bad input never stops the reader
-                    self.counters.ignored += 1
-                    self._note(f"ignored {rx.msg.get_type()}: {exc}")
-
     def _gcs_reader(self) -> None:
         assert self.gcs is not None
         while not self._stop.is_set():
             self.gcs.poll_once(0.05)
 
-    def _on_message(self, rx: Received) -> None:
-        msg = rx.msg
-        kind = msg.get_type()
-        if (msg.get_srcSystem(), msg.get_srcComponent()) != self.vehicle or rx.addr != self._vehicle_addr:
-            self.counters.ignored += 1
-            return  # state and status only from the vehicle, at its address (ground stations use the GCS link)
-        self.vehicle_seen = rx.rx_time  # any message: no need to wait for the next 1 Hz heartbeat
-        if kind != "STATUSTEXT":
-            t_msg = self._vehicle_time(msg)
-            if t_msg is not None:
-                self._watch_clock(t_msg, rx.rx_time)
-        if self.gcs is not None:
-            self.gcs.relay(rx)
-        if kind == "HEARTBEAT":
-            self.vehicle_heartbeat = rx.rx_time
-            armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
-            if not armed:
-                self._disarmed_heartbeat = rx.rx_time  # a restarted autopilot boots disarmed
-            self._heartbeat_armed(armed, rx.rx_time)
-            self.vehicle_mode = int(msg.custom_mode)
-        elif kind == "COMMAND_ACK":
-            with self._ack_cv:
-                self._acks[int(msg.command)] = int(msg.result)
-                self._ack_cv.notify_all()
-        elif kind == "ESC_INFO":
-            count = min(int(msg.count), 4)
-            failed = frozenset(i - msg.index for i in range(msg.index, msg.index + count)
-                               if 0 <= i - msg.index < 4 and msg.failure_flags[i - msg.index] & FAILURE_MASK)
-            with self._lock:
-                self._failed_reported = failed
-        elif kind == "GPS_GLOBAL_ORIGIN":
-            if mavlink.finite(msg.latitude, msg.longitude, msg.altitude) and abs(msg.latitude) <= 90e7 \
-                    and abs(msg.longitude) <= 180e7:
-                self.origin = Origin(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
-        elif kind == "STATUSTEXT":
-            pass
-        elif kind == "TIMESYNC":
-            self.round_trip.answer(int(msg.tc1), int(msg.ts1))
-        else:
-            try:
-                sample = self.assembler.take(rx)
-            except ValueError as exc:
-                self._flag_bad(str(exc))
-                return
-            if sample is None:
-                return
-            if not np.all(np.isfinite(sample.x)) or not math.isfinite(sample.t):
-                self._flag_bad("state not finite")
-                return
-            prev = self._last_state
-            if prev is not None and sample.t > prev.t + self._plausible_ahead_s(prev.t, prev.rx_time, sample.rx_time):
-                self._flag_bad(f"state from the future (t = {sample.t:.3g} s, last {prev.t:.3f} s): ignored")
-                return
-            if sample.t <= self._last_sample_t:
-                if sample.t < self._last_sample_t - LATE_SAMPLE_S:
-                    self.counters.backwards += 1
-                    self._flag_bad(f"vehicle clock ran backwards ({sample.t:.3f} s < {self._last_sample_t:.3f} s)")
-                else:
-                    self.counters.late_samples += 1  # a duplicate, or one the network reordered: dropped
-                return
-            with self._lock:
-                prev = self._last_state
-                if prev is not None and sample.rx_time > prev.rx_time + 1e-3 and sample.t - prev.t < 1.0:
-                    rate = (sample.t - prev.t) / (sample.rx_time - prev.rx_time)
-                    self._rate = 0.9 * self._rate + 0.1 * min(max(rate, 0.1), 1e3)
-                self._last_sample_t = sample.t
-                self._latest = sample
-                self._last_state = sample
-                self.counters.samples += 1
-            self._new_state.set()
-
-    def _heartbeat_armed(self, armed: bool, wall: float) -> None:
-        """The armed state the vehicle's heartbeats report, believed when it persists: ARMED_PERSIST
-        heartbeats in a row over ARMED_PERSIST_S agree, so a forged heartbeat between genuine ones flips
-        nothing. The first heartbeat is believed at once; our own arm/disarm on the vehicle's ACK."""
-        if not self._armed_seen:
-            self._armed_seen = True
-            self.vehicle_armed = armed
-            return
-        cand = self._armed_candidate
-        if armed == self.vehicle_armed:
-            self._armed_candidate = None
-            return
-        if cand is None or cand[0] != armed:
-            self._armed_candidate = (armed, wall, 1)
-            return
-        cand = (armed, cand[1], cand[2] + 1)
-        self._armed_candidate = cand
-        if cand[2] >= ARMED_PERSIST and wall - cand[1] >= ARMED_PERSIST_S:
-            self._armed_candidate = None
-            self.vehicle_armed = armed
-            if not armed:
-                self.statustext("the vehicle disarmed itself", mav.MAV_SEVERITY_WARNING)
-                if self.exit_on_complete and not self.finished:
-                    self.exit_reason = "the vehicle disarmed itself: the mission cannot complete"
-
-    def _set_armed(self, armed: bool) -> None:
-        """The armed state as the vehicle acknowledged it (ARM_DISARM ACCEPTED)."""
-        self.vehicle_armed = armed
-        self._armed_candidate = None
-
-    def _plausible_ahead_s(self, last_t: float, last_wall: float, now_wall: float) -> float:
-        """How far past ``last_t`` the vehicle's clock can be by now (a generous bound)."""
-        return max(10.0, 10.0 * self.T) + 2.0 * max(1.0, self._rate) * max(0.0, now_wall - last_wall)
-
-    def _watch_clock(self, t: float, wall: float) -> None:
-        """Follow the vehicle's clock over every timed message, to tell a restart (the clock back near
-        zero) from one odd message: a restart is confirmed by RESTART_CONFIRM messages in a row that
-        go on from the new base. A time far ahead of any plausible clock is not adopted."""
-        clock, clock_wall = self._vehicle_clock, self._vehicle_clock_wall
-        if t < clock - RESTART_JUMP_S and t < RESTART_NEAR_ZERO_S:
-            cand = self._restart_candidate
-            if cand is None or t < cand[1] - 1e-6 or t > cand[1] + self._plausible_ahead_s(cand[1], cand[2], wall):
-                self._restart_candidate = (t, t, wall, 1)
-                self._restart_wall0 = wall
-            else:
-                self._restart_candidate = (cand[0], t, wall, cand[3] + 1)
-            first, last, _, n = self._restart_candidate
-            # Evidence, not three datagrams: the new clock goes on for RESTART_EVIDENCE_S of its own time,
-            # no faster than twice the observed rate, with no message on the old clock in between (one
-            # resets the candidate, below), and a disarmed heartbeat arrived since it began.
-            span_ok = last - first >= RESTART_EVIDENCE_S and \
-                wall - self._restart_wall0 >= (last - first) / (2.0 * max(1.0, self._rate))
-            disarmed = self._disarmed_heartbeat >= self._restart_wall0 - RESTART_HEARTBEAT_LEAD_S
-            if n >= RESTART_CONFIRM and span_ok and disarmed:
-                self._restart_candidate = None
-                self._vehicle_clock, self._vehicle_clock_wall = t, wall
-                self._vehicle_restarted(t)
-            return
-        self._restart_candidate = None
-        if clock == -math.inf or t <= clock + self._plausible_ahead_s(clock, clock_wall, wall):
-            if t > clock:
-                self._vehicle_clock, self._vehicle_clock_wall = t, wall
-        else:
-            self.counters.implausible_times += 1
-
-    def vehicle_clock_ns(self) -> int:
-        """The vehicle's clock now [ns] (> 0), as the ground station sees our time stamps: the last
-        sample's time plus the wall time since, at the observed rate; the wall clock before any sample."""
-        with self._lock:
-            last = self._last_state
-            rate = self._rate
-        if last is None:
-            return max(1, time.monotonic_ns())
-        return max(1, int(1e9 * (last.t + rate * max(0.0, time.monotonic() - last.rx_time))))
-
-    @staticmethod
-    def _vehicle_time(msg) -> float | None:
-        t_us = getattr(msg, "time_usec", None)
-        if isinstance(t_us, int) and t_us > 0:
-            return t_us * 1e-6
-        t_ms = getattr(msg, "time_boot_ms", None)
-        if isinstance(t_ms, int) and t_ms > 0:
-            return t_ms * 1e-3
-        return None
-
-    def _vehicle_restarted(self, t_new: float) -> None:
-        """The vehicle's clock went back to near zero: it restarted (a SITL restart, an autopilot reboot).
-
-        Its streams are set up again, the controller goes idle (MANUAL) and the mission keeps its
-        progress: AUTO, once re-armed, resumes it from the current item."""
-        self.counters.vehicle_restarts += 1
-        with self._lock:
-            last = self._last_sample_t
-            self._last_sample_t = -math.inf
-            self._last_state = None
-            self._latest = None
-        self.vehicle_armed = False
-        self._clock_reset.set()
-        self.statustext(f"vehicle restarted (clock {last:.1f} s -> {t_new:.1f} s): MANUAL; AUTO resumes "
-                        f"the mission", mav.MAV_SEVERITY_CRITICAL)
-        if self.mode != MODE_MANUAL:
-            self._set_mode(MODE_MANUAL, None)
-        if self.exit_on_complete and not self.finished:
-            self.exit_reason = "the vehicle restarted (disarmed): the --start mission cannot resume"
-        threading.Thread(target=self.request_streams, name="restreams", daemon=True).start()
-
-    def _flag_bad(self, why: str) -> None:
-        with self._lock:
-            self.counters.bad_states += 1
-            self._bad_pending = why
-        self._new_state.set()
-
     # ----- helpers -----------------------------------------------------------------------------------
+    def note(self, text: str) -> None:
+        self._note(text)
+
     def _note(self, text: str) -> None:
         print(f"companion: {text}", file=sys.stderr, flush=True)
 
@@ -594,66 +378,10 @@ class Companion:
             self._limited[text] = now
             self.statustext(text, severity)
 
-    def command(self, command: int, *params: float, retries: int | None = None) -> int | None:
-        """COMMAND_LONG to the vehicle with retries; the MAV_RESULT, or None on no answer."""
-        for attempt in range((self.cfg.command_retries if retries is None else retries) + 1):
-            with self._ack_cv:
-                self._acks.pop(command, None)
-            msg = mavlink.command_long(self.ep, self.vehicle, command, *params)
-            msg.confirmation = attempt
-            self.ep.send(msg)
-            deadline = time.monotonic() + self.cfg.command_timeout_s
-            with self._ack_cv:
-                while command not in self._acks and not self._stop.is_set():
-                    left = deadline - time.monotonic()
-                    if left <= 0:
-                        break
-                    self._ack_cv.wait(left)
-                if command in self._acks:
-                    return self._acks[command]
-        return None
-
-    def wait_for_vehicle(self, timeout_s: float) -> bool:
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end and not self._stop.is_set():
-            if self.vehicle_seen is not None:
-                return True
-            time.sleep(0.005)
-        return False
-
-    def request_streams(self) -> None:
-        interval_us = 1e6 / self.cfg.state_rate_hz
-        names = ["ODOMETRY"] if self.cfg.state_source == "odometry" else ["ATTITUDE", "LOCAL_POSITION_NED"]
-        ids = {"ODOMETRY": mav.MAVLINK_MSG_ID_ODOMETRY, "ATTITUDE": mav.MAVLINK_MSG_ID_ATTITUDE,
-               "LOCAL_POSITION_NED": mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED}
-        for name in names + ["ESC_INFO"]:
-            iv = interval_us if name != "ESC_INFO" else 1e6
-            res = self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, ids.get(name, 290), iv)
-            if res != mav.MAV_RESULT_ACCEPTED:
-                self._note(f"SET_MESSAGE_INTERVAL {name}: {'no answer' if res is None else f'result {res}'}")
-        if self.gcs is not None:  # the local frame's geodetic origin, for global mission items
-            self.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, retries=1)
-
-    def arm_and_manual(self, force: bool = False) -> bool:
-        res = self.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MANUAL_MODE)
-        if res != mav.MAV_RESULT_ACCEPTED:
-            self.statustext(f"set MANUAL mode failed ({res})", mav.MAV_SEVERITY_ERROR)
-            return False
-        res = self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, commands.FORCE_ARM if force else 0)
-        if res != mav.MAV_RESULT_ACCEPTED:
-            self.statustext(f"arming failed ({res})", mav.MAV_SEVERITY_ERROR)
-            return False
-        self._set_armed(True)
-        return True
-
     def _send(self, tau: np.ndarray) -> None:
         lim = self.ap.params.thrust_limit_array
         safe = np.clip(np.where(np.isfinite(tau), tau, 0.0), -lim, lim)  # never an out-of-limit command
         self.output.send(safe)
-
-    def position(self) -> np.ndarray | None:
-        s = self._last_state
-        return None if s is None else s.x[:3].copy()
 
     # ----- the ground station's requests (called from the GCS threads) ------------------------------------
     def _queue(self, fn) -> None:
@@ -733,13 +461,13 @@ class Companion:
         if arm:
             if self.vehicle_seen is None:
                 return mav.MAV_RESULT_TEMPORARILY_REJECTED
-            ok = self.arm_and_manual(force=force)
+            ok = self.link.arm_and_manual(force=force)
             if ok:
                 self._queue(lambda sample: self.ap.resume(neutral=True))  # disarmed: nothing acted
             return mav.MAV_RESULT_ACCEPTED if ok else mav.MAV_RESULT_FAILED
         res = self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, commands.FORCE_DISARM if force else 0)
         if res == mav.MAV_RESULT_ACCEPTED:
-            self._set_armed(False)
+            self.link.set_armed(False)
             if self.exit_on_complete and not self.finished:
                 self.exit_reason = "disarmed by the ground station: the mission cannot complete"
             self._has_plan = self._has_plan and self.mode != MODE_MANUAL
@@ -845,7 +573,7 @@ class Companion:
         now_v = sample.t
         while self._setpoints:
             sp = self._setpoints.popleft()
-            t_sp = sample.t - max(0.0, sample.rx_time - sp.rx_time) * self._rate  # on the vehicle clock
+            t_sp = sample.t - max(0.0, sample.rx_time - sp.rx_time) * self.link.rate  # on the vehicle clock
             if sp.v is None:
                 self._stream = None
                 self.ap.set_mission(self._hold("guided", sp.p))
@@ -897,12 +625,12 @@ class Companion:
                                     f"(is it running? is --vehicle right?)")
                 self._note(self.exit_reason)
                 return False
-            self.request_streams()
+            self.link.request_streams()
             self.ready = True
             if not start:
                 self._resume()
             if start:
-                if not self.arm_and_manual():
+                if not self.link.arm_and_manual():
                     self.exit_reason = "the vehicle did not arm (or take MANUAL)"
                     return False
                 self.exit_on_complete = True
@@ -942,12 +670,9 @@ class Companion:
             # In lockstep the vehicle's clock waits for us, so a slow machine is not a dead link.
             timeout = self.tunables.state_timeout_s
             stale_s = timeout if not self.cfg.lockstep else max(10.0, timeout)
-            self._new_state.wait(min(0.1, self.cfg.refresh_s))
+            self.link.wait(min(0.1, self.cfg.refresh_s))
             now = time.monotonic()
-            with self._lock:
-                self._new_state.clear()
-                sample, self._latest = self._latest, None
-                bad, self._bad_pending = self._bad_pending, None
+            sample, bad = self.link.take()
             if sample is None:
                 if bad is None and self.failsafe is None and now - last_good > stale_s:
                     bad = f"no state for {stale_s:g} s"
@@ -972,8 +697,8 @@ class Companion:
                 self.counters.failsafe_events += 1
                 self.statustext(f"failsafe: {self.failsafe}", mav.MAV_SEVERITY_CRITICAL)
             prev_sample_t = sample.t
-            if self._clock_reset.is_set():  # the vehicle restarted: its clock starts again
-                self._clock_reset.clear()
+            if self.link.clock_reset.is_set():  # the vehicle restarted: its clock starts again
+                self.link.clock_reset.clear()
                 t_start = last_tick_t = None
                 self._pending = None
                 self.ap.resume(neutral=True)
@@ -1006,8 +731,7 @@ class Companion:
                 if not was_active:
                     self.ap.resume(neutral=True)
                     was_active = True
-                with self._lock:
-                    reported = self._failed_reported
+                reported = self.link.failed_reported
                 if reported != failed_now and self._pending is None:
                     self.ap.set_failed_axes(set(reported))
                     failed_now = reported
@@ -1176,7 +900,7 @@ class Companion:
                 out = self.ap.tick(sample.t, sample.x)
             else:
                 # The budget is in wall time: a SITL running faster than real time shortens it.
-                budget = self.tunables.deadline_fraction * self.T / max(1.0, self._rate)
+                budget = self.tunables.deadline_fraction * self.T / max(1.0, self.link.rate)
                 left = max(0.0, budget - (time.monotonic() - sample.rx_time))
                 fut = self._worker.submit(self.ap.tick, sample.t, sample.x, 0.8 * left)
                 try:

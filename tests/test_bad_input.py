@@ -122,7 +122,7 @@ def quiet_companion(state_dir, source: str = "odometry", max_items: int = 500,
     comp.ready = True
     watch = B.Watch()
     comp._note = watch.note
-    comp._on_message = watch.wrap("vehicle-link", comp._on_message)
+    comp.link.on_message = watch.wrap("vehicle-link", comp.link.on_message)
     comp.gcs.on_message = watch.wrap("gcs-link", comp.gcs.on_message)
     comp.start()
     return comp, watch
@@ -263,9 +263,9 @@ def test_fuzzed_vehicle_messages(vehicle_comp, name, data):
     assert comp.vehicle_mode == marker, "the vehicle link stopped reading"
     assert watch.errors() == 0, watch.examples
     assert all(t.is_alive() for t in comp._threads)
-    for s in (comp._latest, comp._last_state):  # a sample the control loop may take is finite
+    for s in (comp.link._latest, comp.link._last_state):  # a sample the control loop may take is finite
         assert s is None or (np.all(np.isfinite(s.x)) and math.isfinite(s.t))
-    assert comp._failed_reported <= {0, 1, 2, 3}
+    assert comp.link.failed_reported <= {0, 1, 2, 3}
     o = comp.origin
     assert o is None or (abs(o.lat_deg) <= 90 and abs(o.lon_deg) <= 180 and math.isfinite(o.alt_m))
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from companion import ground
+from companion.app import ground
 from companion.app.config import GcsConfig
 from companion.config import CONFIG_DIR, load_controller, load_mission, load_vehicle
 from companion.core.autopilot import Autopilot

@@ -385,7 +385,7 @@ class LiveRig:
 
         v._handle = self.watch.wrap("sitl", handle)
         v._take_demand = take
-        comp._on_message = self.watch.wrap("vehicle-link", comp._on_message)
+        comp.link.on_message = self.watch.wrap("vehicle-link", comp.link.on_message)
         comp.gcs.on_message = self.watch.wrap("gcs-link", comp.gcs.on_message)
         self.threads: dict[str, threading.Thread] = {}
 
