@@ -270,7 +270,7 @@ def _cmd_gcs(args: argparse.Namespace) -> int:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     """SITL and companion as two processes over UDP, in lockstep: the paper's mission, its results."""
-    from companion.process import run_demo
+    from companion.bench.demo import run_demo
 
     summary = run_demo(model=args.model, scenario=args.scenario, mission=args.mission, out_dir=args.out,
                        transport=args.transport, quiet=args.json, speedup=args.speedup)

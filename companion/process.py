@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.sim import LOG_COLUMNS, SimLog, summarize
+from companion.runlog import LOG_COLUMNS, SimLog, summarize
 
 
 # ----- companion run ------------------------------------------------------------------------------
@@ -61,8 +61,8 @@ def run_companion(
     from companion.config import CONFIG_DIR, load_controller, load_mission, load_vehicle
     from companion.core.autopilot import Autopilot
     from companion.link.mavlink import parse_address
+    from companion.runlog import controller_key, load_dt_model_file, observer_bound
     from companion.runtime import Companion, load_companion_config
-    from companion.sim import controller_key, load_dt_model_file, observer_bound
 
     params = load_vehicle()
     dt_model, model_file = load_dt_model_file(model, params)
@@ -264,13 +264,13 @@ def merge_truth(log: SimLog, sitl_csv: str | Path, T: float) -> SimLog:
 
 
 # ----- companion demo -----------------------------------------------------------------------------
-def _python() -> list[str]:
+def python_module() -> list[str]:
     return [sys.executable, "-u", "-m"]
 
 
 def start_sitl(args: list[str], env: dict[str, str] | None = None, timeout_s: float = 60.0):
     """Start ``sitl run ARGS`` (with ``--port 0``); returns (process, (host, port))."""
-    proc = subprocess.Popen(_python() + ["sitl.cli", "run", "--port", "0", *args], stdout=subprocess.PIPE,
+    proc = subprocess.Popen(python_module() + ["sitl.cli", "run", "--port", "0", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
@@ -320,61 +320,3 @@ def stop_process(proc: subprocess.Popen | None, timeout_s: float = 10.0) -> None
         proc.wait(timeout=5)
     except ProcessLookupError:
         pass
-
-
-def run_demo(model: str = "nn1", scenario: str = "disturbed", mission: str = "paper", out_dir: str = "runs/demo",
-             transport: str = "rc_override", plots: bool = True, quiet: bool = False,
-             timeout_s: float = 7200.0, speedup: float | None = None) -> dict[str, Any]:
-    """SITL and companion as two processes over UDP; returns the ``simulate`` summary.
-
-    In lockstep by default; with ``speedup`` the SITL runs on the wall clock times ``speedup`` and the
-    companion ticks with its deadline, as on a vehicle.
-    """
-    from companion.config import load_mission, load_vehicle
-    from companion.sim import load_dt_model
-    from sitl.scenario import load_scenario
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    tag = f"{Path(model).stem}-{scenario}-udp" + ("" if speedup is None else f"-x{speedup:g}")
-    clock = ["--lockstep"] if speedup is None else ["--speedup", str(speedup)]
-    sitl_log, comp_log, comp_summary = out / f"{tag}-sitl.csv", out / f"{tag}.csv", out / f"{tag}-companion.json"
-    scen = load_scenario(scenario)
-    params = load_vehicle()
-    mis = load_mission(mission)
-    T = load_dt_model(model, params).T
-    wall0 = time.monotonic()
-    sitl = comp = None
-    try:
-        sitl, (host, port) = start_sitl(["--scenario", scenario, "--mission", mission, *clock,
-                                         "--log", str(sitl_log)])
-        cmd = _python() + ["companion.cli", "run", "--vehicle", f"{host}:{port}", "--model", model,
-                           "--mission", mission, "--start", "--transport", transport,
-                           "--log", str(comp_log), "--summary", str(comp_summary),
-                           "--tlog", str(out / f"{tag}.tlog"), "--state-dir", str(out / "state")]
-        if speedup is None:
-            cmd.append("--lockstep")
-        if quiet:
-            cmd.append("--quiet")
-        comp = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=None, start_new_session=True)
-        comp.wait(timeout=timeout_s)
-    finally:
-        stop_process(comp)
-        stop_process(sitl)
-    wall = time.monotonic() - wall0
-    if not comp_summary.exists():
-        raise RuntimeError(f"the companion wrote no summary (exit {comp.returncode if comp else None})")
-    csum = json.loads(comp_summary.read_text())
-    log = merge_truth(read_log(comp_log), sitl_log, T)
-    summary = summarize(log, mis, params, model, scen.name, csum["completed"], csum["qp_solver"], T)
-    summary.update(horizon=csum.get("horizon"), transport="udp", output=transport, lockstep=speedup is None,
-                   speedup=speedup, wall_s=wall,
-                   realtime_factor=summary["sim_time_s"] / wall if wall > 0 else None,
-                   counters=csum.get("counters"), events=csum.get("events"))
-    if plots:
-        from companion.plots import plot_run
-        from companion.sim import write_log
-
-        write_log(comp_log, log)  # with the truth merged in
-        plot_run(log, summary, params, out, tag=tag)
-    return summary

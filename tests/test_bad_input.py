@@ -173,7 +173,7 @@ def test_fuzzed_ground_station_messages(gcs_comp, name, data):
     hints = B.gcs_hints(comp)
     pkts = data.draw(packets(name, hints, [(255, 190), (255, 0), (255, 255), (7, 1)]))
     if name.startswith("SET_POSITION_TARGET"):
-        comp.mode = MODE_GUIDED  # setpoints are decoded only in GUIDED (no control loop runs here)
+        comp.requested_mode = MODE_GUIDED  # setpoints are decoded only in GUIDED (no control loop runs here)
     probe.drain()
     for pkt in pkts:
         probe.ep.send_raw(pkt, [comp.gcs.ep.address])

@@ -200,7 +200,7 @@ def test_can_end_to_end_on_the_virtual_bus(tmp_path, transport):
 
 
 def test_demo_merges_the_sitl_truth_and_writes_figures(tmp_path):
-    from companion.process import run_demo
+    from companion.bench.demo import run_demo
 
     mission = mission_file(tmp_path, duration=24.0)
     summary = run_demo("nn1", "disturbed", str(mission), out_dir=str(tmp_path / "demo"), quiet=True)

@@ -245,8 +245,9 @@ def test_commands_and_who_may_talk(comp):
     raw.send(raw.enc.command_long_encode(*target, mav.MAV_CMD_DO_SET_MODE, 0, 1, 16, 0, 0, 0, 0, 0))  # POSHOLD
     ack = raw.wait("COMMAND_ACK", pred=lambda m: m.command == mav.MAV_CMD_DO_SET_MODE)
     assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED
-    hb = raw.wait("HEARTBEAT", pred=lambda m: m.custom_mode == 16)
-    assert hb is not None and hb.type == mav.MAV_TYPE_SUBMARINE
+    assert comp.requested_mode == 16  # entered by the control loop (none runs here, without a vehicle)
+    hb = raw.wait("HEARTBEAT")
+    assert hb is not None and hb.type == mav.MAV_TYPE_SUBMARINE and hb.custom_mode == comp.mode
     raw.send(raw.enc.command_long_encode(*target, 12345, 0, 0, 0, 0, 0, 0, 0, 0))
     ack = raw.wait("COMMAND_ACK", pred=lambda m: m.command == 12345)
     assert ack is not None and ack.result == mav.MAV_RESULT_UNSUPPORTED
@@ -256,7 +257,7 @@ def test_commands_and_who_may_talk(comp):
     stranger.send(stranger.enc.param_set_encode(*target, b"NMPC_HORIZON", 30.0, mav.MAV_PARAM_TYPE_INT32))
     assert stranger.wait("COMMAND_ACK", timeout=0.7) is None
     assert comp.gcs.counters.ignored_sender >= before + 2
-    assert comp.mode == 16 and comp.table["NMPC_HORIZON"] != 30.0
+    assert comp.requested_mode == 16 and comp.table["NMPC_HORIZON"] != 30.0
     raw.close()
     stranger.close()
     assert np.isfinite(comp.table["NMPC_Q_POS"])

@@ -160,10 +160,10 @@ def test_modes_only_as_ardusub_custom_modes(comp):
         # SET_MODE without the custom flag: refused as DO_SET_MODE would be.
         raw.send(raw.enc.set_mode_encode(target[0], 0, 16))
         assert _ack(raw, mav.MAVLINK_MSG_ID_SET_MODE) == mav.MAV_RESULT_DENIED
-        assert comp.mode == 19
+        assert comp.requested_mode == 19  # (no vehicle here: the loop that enters a mode does not run)
         raw.send(raw.enc.set_mode_encode(target[0], 1, 16))
         assert _ack(raw, mav.MAVLINK_MSG_ID_SET_MODE) == mav.MAV_RESULT_ACCEPTED
-        assert comp.mode == 16
+        assert comp.requested_mode == 16
         # ARM_DISARM 0.3 is no disarm (nor an arm): DENIED, and the vehicle link sees nothing.
         raw.send(raw.enc.command_long_encode(*target, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0.3, 0, 0, 0, 0, 0, 0))
         assert _ack(raw, mav.MAV_CMD_COMPONENT_ARM_DISARM) == mav.MAV_RESULT_DENIED

@@ -6,11 +6,10 @@ up: protocol < solvers < core < link < app (runtime, ground, tuning) < sim / ben
 the SITL is imported only by sim, bench and campaign. A failure lists each offending import as
 ``path:line: module imports target``.
 
-Rules that today's code still breaks, and that issue 16's runtime/ground split is fixing, are marked
-``xfail(strict=True)``: once the code keeps them, the test passes, strict xfail turns that into a failure,
-and the mark (and the entry of :data:`BEING_FIXED` its twin test allows) is to be removed. The static
-ones have a twin that passes now and lets only the known offenders through, so no new one slips in;
-what `companion run` loads is checked by running it (the static app-layer rule is its twin).
+Every rule holds today (issue 16 removed the last offenders: the runtime <-> ground cycle, and
+``companion run`` loading the simulator and the SITL through process.py). :data:`BEING_FIXED` is where
+a known offender would be listed while it is being fixed; it is empty. What `companion run` loads is
+checked by running it (the static app-layer rule is its twin).
 """
 
 from __future__ import annotations
@@ -23,8 +22,6 @@ from collections import defaultdict
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 SCANNED = ("companion", "sitl")
@@ -45,11 +42,10 @@ SIM_LAYER = frozenset({"companion.sim", "companion.bench", "companion.campaign",
 #: parser it builds imports companion.campaign.cli, which loads nothing of the campaign until one is run.)
 RUN_NEVER_LOADS = frozenset({"companion.sim", "companion.plots", "companion.report", "companion.bench",
                              "companion.training", "sitl"})
-XFAIL = pytest.mark.xfail(strict=True, reason="issue 16: being fixed (runtime/ground split)")
 #: The offenders the xfail rules still have; their twin tests let exactly these through.
 BEING_FIXED = {
-    "cycles": frozenset({"companion.runtime", "companion.ground", "companion.app"}),  # runtime <-> ground
-    "sitl": frozenset({"companion.process"}),  # process.py: run_demo's sitl.scenario; process -> sim -> sitl
+    "cycles": frozenset(),
+    "sitl": frozenset(),
 }
 
 
@@ -233,7 +229,6 @@ def _sitl_importers() -> list[Import]:
             and node(i.module) not in SITL_USERS]
 
 
-@XFAIL
 def test_only_sim_bench_and_campaign_import_the_sitl():
     bad = _sitl_importers()
     assert not bad, _report("only companion.sim, companion.bench and companion.campaign import sitl", bad)
@@ -317,7 +312,6 @@ def _cycle_report(cycles) -> str:
     return "\n".join(out)
 
 
-@XFAIL
 def test_no_import_cycles_between_packages():
     cycles = _cycles()
     assert not cycles, _cycle_report(cycles)
@@ -339,7 +333,6 @@ print(json.dumps({"rc": rc, "loaded": loaded}))
 """
 
 
-@XFAIL
 def test_companion_run_never_loads_the_sitl_or_the_simulator(tmp_path):
     """`companion run` against a vehicle that never answers (it gives up after 0.3 s): what it loaded."""
     forbidden = sorted(RUN_NEVER_LOADS)

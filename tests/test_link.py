@@ -85,7 +85,8 @@ def test_param_table_validates():
     assert table.set("A", 5.0) is None and table["A"] == 5.0
     assert "outside" in table.set("A", 11.0) and table["A"] == 5.0
     assert "finite" in table.set("A", float("nan"))
-    assert table.set("B", 2.6) is None and table["B"] == 3.0  # integers round
+    assert "not an integer" in table.set("B", 2.6) and table["B"] != 2.6  # integers are never rounded
+    assert table.set("B", 3.0) is None and table["B"] == 3.0
     assert "unknown" in table.set("ZZ", 1.0)
     assert table.set("C", 4.0) is None and seen == [4.0]
     with pytest.raises(ValueError):

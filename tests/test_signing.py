@@ -311,7 +311,7 @@ def test_unsigned_commands_refused_counted_and_without_effect(comp):
     plain.send(plain.ep.encoder.set_mode_encode(t[0], mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 3))
     answer = plain.wait(lambda m: m.get_type() in ("PARAM_VALUE", "COMMAND_ACK", "MISSION_REQUEST_INT"), 1.0)
     assert answer is None
-    assert comp.table.values["MIS_SPEED"] == speed and comp.mode == ground.MODE_MANUAL
+    assert comp.table.values["MIS_SPEED"] == speed and comp.requested_mode == ground.MODE_MANUAL
     assert comp.gcs.counters.unsigned_refused == 4 and comp.gcs.ep.stats.rx_unsigned_refused == 4
     # the read-only list still works unsigned
     plain.send(plain.ep.encoder.param_request_read_encode(*t, b"MIS_SPEED", -1))
@@ -332,7 +332,7 @@ def test_signed_commands_accepted_and_answers_signed(comp):
     assert pv is not None and pv.param_value == pytest.approx(0.41) and pv.get_signed()
     good.send(mavlink.command_long(good.ep, t, mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 16))
     ack = good.wait(lambda m: m.get_type() == "COMMAND_ACK")
-    assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED and comp.mode == ground.MODE_POSHOLD
+    assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED and comp.requested_mode == ground.MODE_POSHOLD
     hb = good.wait(lambda m: m.get_type() == "HEARTBEAT", 2.5)
     assert hb is not None and hb.get_signed()
     assert comp.gcs.counters.unsigned_refused == comp.gcs.counters.bad_signature_refused == 0

@@ -26,20 +26,38 @@ import copy
 import math
 import time
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import astuple, dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from companion.app.config import GcsConfig
+from companion.app.contract import (
+    Arm,
+    ChangeMode,
+    GroundStationSeen,
+    NewMission,
+    Process,
+    ResetMission,
+    SendMissionCurrent,
+    SetCurrent,
+    StartMission,
+    TakeSetpoint,
+)
+from companion.app.setpoints import (  # noqa: F401 - re-exported: the setpoint decoder's names
+    ACC_IGNORE,
+    FORCE_SET,
+    LOCAL_OFFSET_NED,
+    POS_IGNORE,
+    VEL_IGNORE,
+    YAW_IGNORE,
+    YAW_RATE_IGNORE,
+    Setpoint,
+    SetpointError,
+    decode_setpoint,
+)
 from companion.core.plan import (
-    MAV_FRAME_GLOBAL_INT,
-    MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
     MAV_FRAME_LOCAL_NED,
-    Origin,
-    PlanLimits,
-    check_point,
-    geodetic_to_ned,
 )
 from companion.link import commands, mavlink
 from companion.link.mavlink import Address, Endpoint, Received, mav
@@ -47,7 +65,7 @@ from companion.link.missions import MissionServer
 from companion.link.params import ParamServer
 
 if TYPE_CHECKING:
-    from companion.runtime import Companion
+    pass
 
 MODE_AUTO, MODE_GUIDED, MODE_SURFACE, MODE_POSHOLD, MODE_MANUAL = 3, 4, 9, 16, 19
 MODE_NAMES = {MODE_AUTO: "AUTO", MODE_GUIDED: "GUIDED", MODE_SURFACE: "SURFACE", MODE_POSHOLD: "POSHOLD",
@@ -59,14 +77,6 @@ NOT_RELAYED = frozenset({"HEARTBEAT", "COMMAND_ACK", "COMMAND_LONG", "PARAM_VALU
                          "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_REQUEST", "MISSION_REQUEST_INT",
                          "MISSION_ACK", "MISSION_CURRENT", "MISSION_ITEM_REACHED", "TIMESYNC", "BAD_DATA"})
 
-# POSITION_TARGET_TYPEMASK bits
-POS_IGNORE = 0b111
-VEL_IGNORE = 0b111 << 3
-ACC_IGNORE = 0b111 << 6
-FORCE_SET = 1 << 9
-YAW_IGNORE = 1 << 10
-YAW_RATE_IGNORE = 1 << 11
-LOCAL_OFFSET_NED = 7
 
 #: A sender not in allowed_system_ids is told so at most this often [s].
 STRANGER_REPORT_S = 60.0
@@ -84,67 +94,6 @@ CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPAB
 
 
 @dataclass
-class Setpoint:
-    """A decoded SET_POSITION_TARGET_*: a position alone, or position + velocity (+ acceleration)."""
-
-    p: np.ndarray
-    v: np.ndarray | None
-    a: np.ndarray | None
-    rx_time: float
-
-
-class SetpointError(ValueError):
-    pass
-
-
-def decode_setpoint(msg, origin: Origin | None, position: np.ndarray | None, limits: PlanLimits,
-                    speed_limits: np.ndarray, rx_time: float) -> Setpoint:
-    """Check and convert a SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT; SetpointError says why not."""
-    mask = int(msg.type_mask)
-    if mask & FORCE_SET:
-        raise SetpointError("force setpoints are not supported")
-    pos_bits, vel_bits, acc_bits = mask & POS_IGNORE, mask & VEL_IGNORE, mask & ACC_IGNORE
-    if pos_bits == POS_IGNORE:
-        raise SetpointError("velocity-only setpoints are not supported: send a position")
-    if pos_bits or vel_bits not in (0, VEL_IGNORE) or acc_bits not in (0, ACC_IGNORE):
-        raise SetpointError(f"type_mask {mask:#x}: x, y, z (and vx, vy, vz; afx, afy, afz) go together")
-    if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
-        frame = int(msg.coordinate_frame)
-        p = np.array([msg.x, msg.y, msg.z], dtype=float)
-        if frame == LOCAL_OFFSET_NED:
-            if position is None:
-                raise SetpointError("an offset setpoint needs the vehicle's position")
-            p = p + position
-        elif frame != MAV_FRAME_LOCAL_NED:
-            raise SetpointError(f"frame {frame} not supported: LOCAL_NED (1) or LOCAL_OFFSET_NED (7)")
-    else:
-        frame = int(msg.coordinate_frame)
-        if frame not in (MAV_FRAME_GLOBAL_INT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
-            raise SetpointError(f"frame {frame} not supported: GLOBAL_INT (5) or GLOBAL_RELATIVE_ALT_INT (6)")
-        if origin is None:
-            raise SetpointError("no GPS_GLOBAL_ORIGIN from the vehicle: send local setpoints")
-        alt = float(msg.alt) + (0.0 if frame == MAV_FRAME_GLOBAL_INT else origin.alt_m)
-        p = np.array(geodetic_to_ned(msg.lat_int * 1e-7, msg.lon_int * 1e-7, alt, origin), dtype=float)
-    why = check_point(tuple(p), limits)
-    if why is not None:
-        raise SetpointError(f"outside the envelope: {why} (position {np.round(p, 2).tolist()})")
-    v = a = None
-    if vel_bits == 0:
-        v = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
-        f = limits.speed_fraction
-        if not np.all(np.isfinite(v)):
-            raise SetpointError("velocity not finite")
-        if math.hypot(v[0], v[1]) > f * speed_limits[0] or abs(v[2]) > f * speed_limits[2]:
-            raise SetpointError(f"velocity {np.round(v, 2).tolist()} beyond {f:g} of the speed limits "
-                                f"(u {speed_limits[0]:g}, w {speed_limits[2]:g} m/s)")
-    if acc_bits == 0 and v is not None:
-        a = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
-        if not np.all(np.isfinite(a)):
-            raise SetpointError("acceleration not finite")
-    return Setpoint(p, v, a, rx_time)
-
-
-@dataclass
 class GroundCounters:
     rx: int = 0
     ignored_sender: int = 0
@@ -159,24 +108,27 @@ class GroundCounters:
     setup_signing_refused: int = 0
     key_changes: int = 0
     timesync: int = 0  # TIMESYNC requests answered
+    ignored: int = 0  # messages whose handling raised (bad input): ignored, the reader goes on
     strangers_told: int = 0  # STATUSTEXTs to senders not in allowed_system_ids
 
 
 class GroundLink:
     """The GCS endpoint of ``companion`` (which owns the controller state this reads and queues to)."""
 
-    def __init__(self, comp: Companion, cfg: GcsConfig, tlog=None) -> None:
+    def __init__(self, comp: Process, cfg: GcsConfig, system_id: int, tlog=None) -> None:
         self.comp = comp
         self.cfg = cfg
-        sysid = cfg.system_id if cfg.system_id is not None else comp.cfg.vehicle_system_id
+        sysid = cfg.system_id if cfg.system_id is not None else system_id
         self.ep = Endpoint(cfg.bind, cfg.peers, sysid, cfg.component_id, learn_peers=True)
         allowed = frozenset(cfg.allowed_system_ids)
         self.ep.learn_filter = lambda m: m.get_srcSystem() in allowed  # strangers never become peers
         self.ep.tlog = tlog
         self.counters = GroundCounters()
         self.params = ParamServer(comp.table, self.ep, comp.statustext)
-        self.missions = MissionServer(self.ep, comp.check_item, comp.check_mission, comp.store_mission,
-                                      comp.request_set_current, comp.statustext, max_items=cfg.max_items)
+        self.missions = MissionServer(self.ep, comp.check_item, comp.check_mission,
+                                      lambda items: comp.post(NewMission(tuple(items))),
+                                      lambda seq: comp.post(SetCurrent(seq)).text or None, comp.statustext,
+                                      max_items=cfg.max_items)
         self._relay_last: dict[tuple[str, int], float] = defaultdict(float)
         self._relay_period = 1.0 / cfg.relay_rate_hz if cfg.relay_rate_hz > 0 else math.inf
         self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="gcs-cmd")
@@ -195,21 +147,21 @@ class GroundLink:
 
     # ----- outgoing ------------------------------------------------------------------------------
     def heartbeat(self) -> None:
-        comp = self.comp
-        mode = comp.mode
+        st = self.comp.snapshot()
+        mode = st.mode
         base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if comp.vehicle_armed:
+        if st.armed:
             base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
         if mode in FLYING_MODES:
             base |= mav.MAV_MODE_FLAG_GUIDED_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
         if mode == MODE_AUTO:
             base |= mav.MAV_MODE_FLAG_AUTO_ENABLED
-        if not comp.ready:
+        if not st.ready:
             status = mav.MAV_STATE_BOOT  # no vehicle yet (or its streams not set up)
-        elif comp.failsafe is not None:
+        elif st.failsafe is not None:
             status = mav.MAV_STATE_CRITICAL
         else:
-            status = mav.MAV_STATE_ACTIVE if comp.vehicle_armed else mav.MAV_STATE_STANDBY
+            status = mav.MAV_STATE_ACTIVE if st.armed else mav.MAV_STATE_STANDBY
         self.ep.send(self.ep.encoder.heartbeat_encode(mav.MAV_TYPE_SUBMARINE, mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                                       base, mode, status))
 
@@ -247,12 +199,12 @@ class GroundLink:
             try:
                 self.on_message(rx)
             except Exception as exc:  # noqa: BLE001 - bad input never stops the reader
-                self.comp.counters.ignored += 1
-                self.comp._note(f"ignored {rx.msg.get_type()} from the ground station: {exc!r}")
+                self.counters.ignored += 1
+                self.comp.note(f"ignored {rx.msg.get_type()} from the ground station: {exc!r}")
         try:
             self.missions.service()
         except Exception as exc:  # noqa: BLE001
-            self.comp._note(f"mission service: {exc!r}")
+            self.comp.note(f"mission service: {exc!r}")
         if self._refused and time.monotonic() - self._refused_reported >= REFUSAL_REPORT_S:
             self._report_refusals()
 
@@ -282,12 +234,12 @@ class GroundLink:
             names = ", ".join(_msg_name(i) for i in sorted(ids, key=lambda i: -ids[i])[:3])
             text = (f"refused {n} {REFUSAL_WORDS[kind]} message{'s' if n != 1 else ''} from {sysid}/{compid} "
                     f"in the last {window} s: {names}" + (", ..." if len(ids) > 3 else ""))
-            self.comp._note(text)
+            self.comp.note(text)
             self.statustext(text, mav.MAV_SEVERITY_WARNING)
         if len(pending) > 3:
             rest = sum(n for _, n, _ in pending[3:])
             text = f"refused {rest} more messages from {len(pending) - 3} other senders in the last {window} s"
-            self.comp._note(text)
+            self.comp.note(text)
             self.statustext(text, mav.MAV_SEVERITY_WARNING)
 
     def on_setup_signing(self, rx: Received) -> None:
@@ -324,7 +276,7 @@ class GroundLink:
         if kind == "HEARTBEAT":
             if src not in self._gcs_seen:
                 self._gcs_seen[src] = rx.rx_time
-                self.comp.on_new_ground_station(src)
+                self.comp.post(GroundStationSeen(src))
             self._gcs_seen[src] = rx.rx_time
             return
         if self.params.handle(rx) or self.missions.handle(rx):
@@ -338,7 +290,7 @@ class GroundLink:
                 if isinstance(parsed, commands.Refusal):
                     result, why = parsed.result, parsed.text
                 else:
-                    result, why = self.comp.request_mode(parsed.value)
+                    result, why = astuple(self.comp.post(ChangeMode(parsed.value)))
                 if why:
                     self.comp.statustext_limited(why, mav.MAV_SEVERITY_WARNING)
                 # answered as ArduPilot does: COMMAND_ACK with the message's id as the command
@@ -358,7 +310,7 @@ class GroundLink:
             # Answered as ArduPilot does (MAVROS and other ground software sync their clock to ours):
             # tc1 = our clock [ns], the vehicle's, on which our messages are stamped; ts1 echoed.
             self.counters.timesync += 1
-            self.ep.send(self.ep.encoder.timesync_encode(self.comp.vehicle_clock_ns(), msg.ts1), rx.addr)
+            self.ep.send(self.ep.encoder.timesync_encode(self.comp.snapshot().vehicle_clock_ns, msg.ts1), rx.addr)
 
     def _tell_stranger(self, src: tuple[int, int], rx: Received) -> None:
         """A sender not in allowed_system_ids is told why nothing it sends is answered: one STATUSTEXT
@@ -373,7 +325,7 @@ class GroundLink:
         allowed = ", ".join(map(str, self.cfg.allowed_system_ids))
         text = (f"system {src[0]}/{src[1]} ignored: not an allowed ground station ({allowed}); "
                 f"set [gcs] allowed_system_ids")
-        self.comp._note(text)
+        self.comp.note(text)
         for msg in mavlink.statustext_chunks(self.ep, text, mav.MAV_SEVERITY_WARNING):
             self.ep.send(msg, rx.addr)
 
@@ -421,19 +373,19 @@ class GroundLink:
 
             def run() -> None:
                 try:
-                    result = comp.gcs_arm(arm, force=parsed.force)
+                    result = comp.post(Arm(arm, parsed.force)).result
                 except Exception as exc:  # noqa: BLE001
-                    comp._note(f"arming: {exc!r}")
+                    comp.note(f"arming: {exc!r}")
                     result = mav.MAV_RESULT_FAILED
                 self._ack(rx, result)
             self._worker.submit(run)
         elif parsed.kind == "mode":
-            result, why = comp.request_mode(parsed.value)
+            result, why = astuple(comp.post(ChangeMode(parsed.value)))
             if why:
                 comp.statustext(why, mav.MAV_SEVERITY_WARNING)
             self._ack(rx, result)
         elif parsed.kind == "mission_start":
-            result, why = comp.request_mission_start(parsed.value)
+            result, why = astuple(comp.post(StartMission(parsed.value)))
             if why:
                 comp.statustext(why, mav.MAV_SEVERITY_WARNING)
             self._ack(rx, result)
@@ -441,7 +393,7 @@ class GroundLink:
             seq = self.missions.current if parsed.value == -1 else parsed.value
             why = self.missions.set_current(seq)
             if why is None and parsed.reset:
-                comp.reset_mission_state()
+                comp.post(ResetMission())
             if why:
                 comp.statustext(f"set current refused: {why}", mav.MAV_SEVERITY_WARNING)
             self._ack(rx, mav.MAV_RESULT_ACCEPTED if why is None else mav.MAV_RESULT_DENIED)
@@ -458,9 +410,9 @@ class GroundLink:
         elif msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
             self.heartbeat()
         elif msg_id == mav.MAVLINK_MSG_ID_MISSION_CURRENT:
-            comp.send_mission_current()
-        elif msg_id == mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN and comp.origin is not None:
-            o = comp.origin
+            comp.post(SendMissionCurrent())
+        elif msg_id == mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN and comp.snapshot().origin is not None:
+            o = comp.snapshot().origin
             self.ep.send(self.ep.encoder.gps_global_origin_encode(int(o.lat_deg * 1e7), int(o.lon_deg * 1e7),
                                                                   int(o.alt_m * 1e3)), to)
         else:
@@ -470,18 +422,18 @@ class GroundLink:
     def on_setpoint(self, rx: Received) -> None:
         comp = self.comp
         self.counters.setpoints += 1
-        if comp.mode != MODE_GUIDED:
+        st = comp.snapshot()
+        if st.requested_mode != MODE_GUIDED:  # the mode asked for: the loop enters it before it takes these
             self.counters.setpoints_refused += 1
             comp.statustext_limited("setpoint refused: not in GUIDED mode", mav.MAV_SEVERITY_WARNING)
             return
         try:
-            sp = decode_setpoint(rx.msg, comp.origin, comp.position(), comp.tunables.limits,
-                                 comp.ap.params.speed_limit_array, rx.rx_time)
+            sp = decode_setpoint(rx.msg, st.origin, st.position, st.limits, st.speed_limits, rx.rx_time)
         except SetpointError as exc:
             self.counters.setpoints_refused += 1
             comp.statustext_limited(f"setpoint refused: {exc}", mav.MAV_SEVERITY_WARNING)
             return
-        comp.queue_setpoint(sp)
+        comp.post(TakeSetpoint(sp))
 
 
 def _msg_name(msg_id: int) -> str:

@@ -127,6 +127,15 @@ class Autopilot:
         it is what acts from t + d. The observer is not told (see :meth:`sent` for that)."""
         self._record(t, np.asarray(tau, dtype=float))
 
+    def replace_command(self, t: float, tau: np.ndarray) -> None:
+        """What went out in answer to the sample at ``t`` was ``tau``, not the tick's own result (the tick
+        overran and a fallback went out): the delay's history is corrected. Nothing is recorded when
+        the history no longer holds ``t`` (superseded)."""
+        for i, (ts, _) in enumerate(self._sent):
+            if ts == t:
+                self._sent[i] = (ts, np.array(tau, dtype=float))
+                return
+
     @property
     def delay(self) -> float:
         return self.settings.input_delay_s

@@ -144,6 +144,20 @@ class PositionTargetTypemask(IntFlag):
 
 
 @unique
+class MavSeverity(IntEnum):
+    """MAV_SEVERITY: STATUSTEXT's ``severity``."""
+
+    EMERGENCY = 0
+    ALERT = 1
+    CRITICAL = 2
+    ERROR = 3
+    WARNING = 4
+    NOTICE = 5
+    INFO = 6
+    DEBUG = 7
+
+
+@unique
 class MsgId(IntEnum):
     """Message ids the project names by number: ESC_INFO and ESC_STATUS, which the PyPI release of
     pymavlink leaves out (companion/link/esc_messages_gen.py, generated from esc_messages.xml)."""
@@ -164,6 +178,7 @@ MAVLINK_ENUMS: dict[type[IntEnum] | type[IntFlag], tuple[str, str]] = {
     MavMissionResult: ("MAV_MISSION_RESULT", "MAV_MISSION_"),
     MissionState: ("MISSION_STATE", "MISSION_STATE_"),
     PositionTargetTypemask: ("POSITION_TARGET_TYPEMASK", "POSITION_TARGET_TYPEMASK_"),
+    MavSeverity: ("MAV_SEVERITY", "MAV_SEVERITY_"),
     MsgId: ("", "MAVLINK_MSG_ID_"),  # message ids: no enum, one constant per message
 }
 
