@@ -482,9 +482,9 @@ def test_mavsdk_arm_start_mission_hold_rtl_offboard_disarm(tmp_path):
 
         # start_mission(): home and one waypoint 1 m down where the vehicle is.
         home = RawItem(0, 0, 16, 1, 1, 0.0, 0.0, 0.0, 0.0, 430900000, 59200000, 0.0, 0)
-        wp = RawItem(1, 3, 16, 0, 1, 0.0, 0.0, 0.0, math.nan, 430900000, 59200000, -1.0, 0)
-        await asyncio.wait_for(s.drone.mission_raw.upload_mission([home, wp]), 30)
+        wp = RawItem(1, 3, 16, 0, 1, 0.0, 0.0, 0.0, 0.0, 430900000, 59200000, -1.0, 0)  # no NaN: not this test's
         try:
+            await asyncio.wait_for(s.drone.mission_raw.upload_mission([home, wp]), 30)
             await asyncio.wait_for(s.drone.mission_raw.start_mission(), 20)
             after = await s.settled_mode()
             log["start_mission"] = f"accepted -> mode {after} ({MODE_NAMES.get(after, '?')})"
@@ -693,13 +693,17 @@ def test_mavsdk_mission_raw_harbour_flown_to_completion(tmp_path):
         await asyncio.wait_for(s.drone.action.disarm(), 20)
         return out
 
-    ref = mavproxy_reference(tmp_path)
     t0 = time.monotonic()
     out, s = run_session(tmp_path, body, 300)
     wall = time.monotonic() - t0
     err, phases = max_tracking_error(s.tlog)
     held = held_before_reached(s.tlog, 4)
     first_leg = reference_speed_until_reached(s.tlog, 1)
+    try:
+        ref = mavproxy_reference(tmp_path)  # after MAVSDK's, so that its trouble cannot hide MAVSDK's results
+        ref_error = None
+    except AssertionError as e:
+        ref, ref_error = None, str(e)
     figures = {"mavsdk": {"max_3d_err_m": err,
                           "phases": [(p["name"], p["max_3d_err_m"], p["duration_s"]) for p in phases],
                           "lockstep_timeouts": s.sitl_stopped.get("link", {}).get("lockstep_timeouts"),
@@ -711,17 +715,24 @@ def test_mavsdk_mission_raw_harbour_flown_to_completion(tmp_path):
     (tmp_path / "figures.json").write_text(json.dumps(figures, indent=1))
     print("\nMAVSDK_FIGURES " + json.dumps(figures))
     print("\n".join(out["downloaded"]))
-    assert s.reached == [1, 2, 3, 4, 5], s.reached
-    # MIS_SPEED read back 0.45 before the upload: the first leg (before item 2's DO_CHANGE_SPEED) flies it.
-    assert first_leg is not None and abs(first_leg - 0.45) < 2e-3, (
-        f"the first leg's reference went at {first_leg} m/s: MIS_SPEED = 0.45 was set and read back before "
-        f"the upload, arm and start, yet the mission did not fly it")
+    failures = []
+    if s.reached != [1, 2, 3, 4, 5]:
+        failures.append(f"MISSION_ITEM_REACHED {s.reached}, not [1, 2, 3, 4, 5]")
     # ArduPilot sends MISSION_ITEM_REACHED when an item is done: item 4 holds 3 s within 0.3 m first.
-    assert held is not None and held >= sent[4].param1 - 1.0, (
-        f"MISSION_ITEM_REACHED 4 came when the reference had stood at item 4 for {held} s (vehicle clock); "
-        f"its hold is {sent[4].param1:g} s, so it was sent before the hold was done")
-    if ref is not None:
+    if held is None or held < sent[4].param1 - 1.0:
+        failures.append(f"MISSION_ITEM_REACHED 4 came when the reference had stood at item 4 for {held} s "
+                        f"(vehicle clock); its hold is {sent[4].param1:g} s, so it was sent before the hold was done")
+    # MIS_SPEED read back 0.45 before the upload: the first leg (before item 2's DO_CHANGE_SPEED) flies it.
+    if first_leg is None or abs(first_leg - 0.45) > 2e-3:
+        failures.append(f"the first leg's reference went at {first_leg} m/s: MIS_SPEED = 0.45 was set and read "
+                        f"back before the upload, arm and start, yet the mission did not fly it")
+    if ref_error is not None:
+        failures.append(f"MAVProxy's reference session failed: {ref_error}")
+    elif ref is not None:
         bound = TRACKING_FACTOR * ref["max_3d_err_m"] + TRACKING_SLACK_M
-        assert err <= bound, f"MAVSDK's session: max 3-D error {err:.4f} m > {bound:.4f} m (MAVProxy {ref})"
+        if err > bound:
+            failures.append(f"MAVSDK's session: max 3-D error {err:.4f} m > {bound:.4f} m "
+                            f"({TRACKING_FACTOR:g} x MAVProxy's {ref['max_3d_err_m']:.4f} m + {TRACKING_SLACK_M} m)")
     if s.problems:  # start_mission() itself is held by test_mavsdk_arm_start_mission_hold_rtl_offboard_disarm
         warnings.warn("; ".join(s.problems), stacklevel=1)
+    assert not failures, "\n".join(failures)
