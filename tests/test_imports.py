@@ -211,6 +211,16 @@ def test_link_imports_nothing_above_it():
     assert not bad, _report("companion.link never imports the app, sim, bench, campaign, cli or sitl", bad)
 
 
+def test_only_the_mavlink_package_imports_pymavlink():
+    """pymavlink's dialect is imported by companion.link.mavlink.dialect alone (the package re-exports it);
+    elsewhere in companion/ and sitl/ only gcs_client's lazy mavwp (`companion gcs`, WPL files)."""
+    dialect = "companion.link.mavlink.dialect"
+    bad = [i for i in all_imports() if i.target.split(".")[0] == "pymavlink"
+           and not (i.module == dialect or (i.module == "companion.link.gcs_client" and i.where))]
+    assert not bad, _report(f"only {dialect} imports pymavlink", bad)
+    assert any(i.module == dialect and i.target.startswith("pymavlink.dialects") for i in all_imports())
+
+
 def test_app_imports_neither_the_simulation_layer_nor_the_sitl():
     bad = [i for i in all_imports() if node(i.module) in APP and _ours(i.target) and node(i.target) in SIM_LAYER]
     assert not bad, _report("the app layer (app, runtime, ground, tuning) never imports sim, bench, campaign, "
