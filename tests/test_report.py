@@ -137,17 +137,17 @@ def test_tick_record_round_trips():
 
 
 def test_phase_texts_are_the_runtimes_and_parse_back():
-    """The texts simulate writes are those the companion sends (runtime.Companion._telemetry)."""
+    """The texts simulate writes are those the companion sends (runtime.Companion._report_events)."""
     from companion.link.telemetry import parse_phase_text, phase_event_text
 
     events = [PhaseEvent("completed", -1, "hold", 10.0), PhaseEvent("started", 1, "transit", 110.04),
               PhaseEvent("failed", 1, "transit", 710.0, "target not reached within 600 s (distance 3.20 m)")]
-    # The companion formats its phase STATUSTEXTs with the same function (runtime.Companion._telemetry).
+    # The companion formats its phase STATUSTEXTs with the same function (runtime.Companion._report_events).
     import inspect
 
     from companion import runtime
 
-    assert "phase_event_text(" in inspect.getsource(runtime.Companion._telemetry)
+    assert "phase_event_text(" in inspect.getsource(runtime.Companion._report_events)
     sent = [phase_event_text(e.index, e.name, e.kind, e.t, e.reason) for e in events]
     assert sent[1][0] == "phase 2 transit started at t=110.0s"
 

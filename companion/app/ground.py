@@ -415,6 +415,12 @@ class GroundLink:
             o = comp.snapshot().origin
             self.ep.send(self.ep.encoder.gps_global_origin_encode(int(o.lat_deg * 1e7), int(o.lon_deg * 1e7),
                                                                   int(o.alt_m * 1e3)), to)
+        elif msg_id == mav.MAVLINK_MSG_ID_HOME_POSITION and comp.snapshot().origin is not None:
+            # Home is the local frame's origin (where x, y, z = 0): what MAVSDK's telemetry.home() shows.
+            o = comp.snapshot().origin
+            self.ep.send(self.ep.encoder.home_position_encode(
+                int(o.lat_deg * 1e7), int(o.lon_deg * 1e7), int(o.alt_m * 1e3), 0.0, 0.0, 0.0,
+                [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0), to)
         else:
             return mav.MAV_RESULT_DENIED
         return mav.MAV_RESULT_ACCEPTED

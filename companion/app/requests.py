@@ -104,12 +104,15 @@ class Requests:
 
     def _auto_mission(self, first: int) -> tuple[Mission | None, str, int]:
         """The mission AUTO flies (MIS_FILE), from item ``first``; or None and why not; and the offset
-        of its items (a config mission resumed at a phase counts its phases from there). Reads only."""
-        choice = self.tunables.mission_file
+        of its items (a config mission resumed at a phase counts its phases from there). Reads only:
+        the parameters as the ground station set them last (a MIS_SPEED or MIS_FILE set just before
+        AUTO counts, though the loop takes them up only at its next tick)."""
+        asked = self._tunables_asked()
+        choice = asked.mission_file
         if choice > 0:
             names = list(self.config_missions)
             if choice > len(names):
-                return None, f"MIS_FILE {choice}: no such mission"
+                return None, f"MIS_FILE {choice}: no such mission", 0
             mission = self.config_missions[names[choice - 1]]
             if not 1 <= first <= len(mission.phases):
                 return None, f"{mission.name} has phases 1..{len(mission.phases)}, not {first}", 0
@@ -120,9 +123,17 @@ class Requests:
         if len(items) < 2:
             return None, "no mission: upload one (or set MIS_FILE to a config mission)", 0
         try:
-            return compile_items(items, self.ap.params, self.tunables.limits, self.origin, first=first), "", 0
+            return compile_items(items, self.ap.params, asked.limits, self.origin, first=first), "", 0
         except PlanError as exc:
             return None, f"mission cannot be flown: {exc}", 0
+
+    def _tunables_asked(self):
+        """The settings with the parameter table's values (what the ground station set last; the loop
+        applies them at its next tick), or those in force when the table's set is inconsistent."""
+        try:
+            return apply(self.table.values, self.tunables)
+        except ValueError:
+            return self.tunables
 
     def request_mode(self, mode: int) -> tuple[int, str]:
         """A ground station's mode (its thread): checked by the supervisor's rules, applied by the loop."""
@@ -189,10 +200,10 @@ class Requests:
         self.send_mission_current()
 
     def check_item(self, item: MissionItem) -> None:
-        check_item(item, self.tunables.limits, self.ap.params, self.origin)
+        check_item(item, self._tunables_asked().limits, self.ap.params, self.origin)
 
     def check_mission(self, items: list[MissionItem]) -> None:
-        compile_items(items, self.ap.params, self.tunables.limits, self.origin)
+        compile_items(items, self.ap.params, self._tunables_asked().limits, self.origin)
 
     def store_mission(self, items: list[MissionItem]) -> None:
         """A new mission was accepted: save it first (raises if it cannot be saved), then stop the old one."""
@@ -205,7 +216,7 @@ class Requests:
         names = list(self.config_missions)
         if names:
             listing = ", ".join(f"{i + 1} {n}" for i, n in enumerate(names))
-            self.statustext(f"MIS_FILE: 0 uploaded, {listing}"[:50], mav.MAV_SEVERITY_INFO)
+            self.statustext(f"MIS_FILE: 0 uploaded, {listing}", mav.MAV_SEVERITY_INFO)
 
     def send_mission_current(self) -> None:
         if self.gcs is None:

@@ -122,6 +122,25 @@ def check_home(item: MissionItem) -> None:
             raise PlanError(item.seq, code, f"home {axis} is not finite ({value})", item.command)
 
 
+#: The frames a home position comes in (QGroundControl and MAVProxy send item 0 in GLOBAL).
+HOME_FRAMES = (mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT)
+
+
+def home_warning(items: list[MissionItem]) -> str | None:
+    """Why item 0 looks like a waypoint meant to be flown rather than home, or None.
+
+    As in ArduPilot, item 0 is home and is never flown, whatever it holds. A client that does not know
+    the convention (MAVSDK's Mission plugin sends its first waypoint as seq 0, in a relative frame)
+    loses that waypoint; it is said, not silently dropped."""
+    if len(items) < 2:
+        return None
+    home = items[0]
+    if home.frame in HOME_FRAMES:
+        return None
+    return (f"item 0 ({command_name(home.command)}, frame {home.frame}) is home and is not flown, as in "
+            f"ArduPilot: send home first")
+
+
 def describe(item: MissionItem) -> str:
     return f"item {item.seq} ({command_name(item.command)})"
 
@@ -139,6 +158,7 @@ class Upload:
 @dataclass
 class MissionCounters:
     uploads_accepted: int = 0
+    home_not_global: int = 0  # accepted missions whose item 0 looked like a waypoint (said, not flown)
     uploads_refused: int = 0
     uploads_timed_out: int = 0
     items_re_requested: int = 0
@@ -306,8 +326,12 @@ class MissionServer:
         self.current = 0
         self.counters.uploads_accepted += 1
         self._ack(rx, mav.MAV_MISSION_ACCEPTED)
-        self.notify(f"mission of {max(0, len(items) - 1)} items accepted" if items else "mission cleared",
-                    mav.MAV_SEVERITY_INFO)
+        self.notify(f"mission of {max(0, len(items) - 1)} items accepted (item 0 is home)" if items
+                    else "mission cleared", mav.MAV_SEVERITY_INFO)
+        why = home_warning(items)
+        if why is not None:
+            self.counters.home_not_global += 1
+            self.notify(why, mav.MAV_SEVERITY_WARNING)
 
     def _on_mission_request_list(self, rx: Received) -> None:
         msg = rx.msg
