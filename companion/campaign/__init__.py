@@ -8,8 +8,9 @@ interrupted campaign resumes where it stopped. ``companion campaign report DIR``
 
 Modules (only ``runner`` imports Ray, and only when a campaign is run):
 
-- :mod:`~companion.campaign.spec`: reading and validating a spec; the run plan; keys; the
-  ``companion simulate`` command that reproduces a run.
+- :mod:`~companion.campaign.spec`: reading and validating a spec (its types are in
+  :mod:`~companion.campaign.values`: factor values, a run with its key and the ``companion simulate``
+  command that reproduces it; which combinations run is :mod:`~companion.campaign.selection`).
 - :mod:`~companion.campaign.worker`: one run, on a worker (no Ray in it).
 - :mod:`~companion.campaign.store`: the results folder (append with fsync, recovery after a kill).
 - :mod:`~companion.campaign.runner`: the Ray session and the driver loop.

@@ -33,269 +33,48 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import itertools
 import json
-import math
 import os
 import random
 import re
-import shlex
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from companion.config import CONFIG_DIR, load_controller, mission_from_mapping, read_toml, resolve_named
-from companion.core.mission import Mission
+from companion.campaign.selection import sample_settings, selected
+from companion.campaign.values import (
+    FACTOR_NAMES,
+    FACTORS,
+    KEY_VERSION,
+    MAX_PRODUCT,
+    CampaignError,
+    CampaignSpec,
+    ControllerValue,
+    FaultsValue,
+    FileRef,
+    MissionValue,
+    ModelValue,
+    PlantValue,
+    ProjectFiles,
+    Run,
+    RunSettings,
+    ScenarioValue,
+    display_path,
+    toml_value,
+)
+from companion.config import load_controller, mission_from_mapping, read_toml, resolve_named
 from companion.core.schema import ConfigError, Section
-from sitl.faults import ThrusterFault
 from sitl.mismatch import KEYS as PLANT_KEYS
 from sitl.mismatch import PlantSpec
-from sitl.scenario import Scenario, load_scenario
+from sitl.scenario import load_scenario
 
-#: The key's format: bump it when what goes into a key changes (old results are then run again).
-KEY_VERSION = 1
-#: Factors in the order of the product (and of the report), with the name of their [factors] key.
-FACTORS = (("mission", "missions"), ("model", "models"), ("scenario", "scenarios"), ("seed", "seeds"),
-           ("plant", "plants"), ("faults", "faults"), ("controller", "controller"))
-FACTOR_NAMES = tuple(name for name, _ in FACTORS)
-#: A product larger than this is refused (use [select] include or a smaller spec).
-MAX_PRODUCT = 200_000
+#: The spec's types (companion.campaign.values) are importable from here, as before the split.
+__all__ = [
+    "KEY_VERSION", "FACTORS", "FACTOR_NAMES", "MAX_PRODUCT", "CampaignError", "FileRef", "display_path",
+    "MissionValue", "ModelValue", "ScenarioValue", "PlantValue", "FaultsValue", "ControllerValue", "toml_value",
+    "RunSettings", "ProjectFiles", "Run", "CampaignSpec", "load_spec",
+]
+
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
-
-
-class CampaignError(ValueError):
-    """A campaign cannot be run as asked (its results folder, Ray, a cluster); the message says why."""
-
-
-# ----- values of the factors ----------------------------------------------------------------------
-@dataclass(frozen=True)
-class FileRef:
-    """A file a run reads: its path on the driver and the SHA-256 of its bytes (part of the run's key)."""
-
-    path: str
-    sha256: str
-
-    @classmethod
-    def of(cls, path: str | Path) -> FileRef:
-        p = Path(path).resolve()
-        return cls(str(p), hashlib.sha256(p.read_bytes()).hexdigest())
-
-    def read(self) -> bytes:
-        """The bytes, checked against the checksum taken when the spec was read."""
-        data = Path(self.path).read_bytes()
-        if hashlib.sha256(data).hexdigest() != self.sha256:
-            raise CampaignError(f"{self.path} changed while the campaign was being prepared; run it again")
-        return data
-
-
-def display_path(path: str | Path) -> str:
-    """A path as a command line run from here names it: relative when under the current folder."""
-    p = Path(path).resolve()
-    try:
-        return str(p.relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return str(p)
-
-
-@dataclass(frozen=True)
-class MissionValue:
-    text: str          # as written in the spec
-    arg: str           # simulate --mission
-    file: FileRef
-    mission: Mission
-
-
-@dataclass(frozen=True)
-class ModelValue:
-    text: str
-    arg: str           # simulate --model
-    file: FileRef | None  # None: an RK4 model (built from vehicle.toml, no file)
-
-    @property
-    def stem(self) -> str:
-        """The name controller.toml's [models.NAME] table is looked up by (as simulate does)."""
-        return Path(self.arg).stem
-
-
-@dataclass(frozen=True)
-class ScenarioValue:
-    text: str
-    arg: str           # simulate --scenario
-    file: FileRef
-    scenario: Scenario
-    vehicle: FileRef | None  # the scenario's [plant] vehicle file, if it names one
-
-
-@dataclass(frozen=True)
-class PlantValue:
-    """``items``: the ``--plant KEY=VALUE`` arguments (empty: the scenario's plant)."""
-
-    items: tuple[str, ...] = ()
-    spec: PlantSpec | None = None
-    vehicle: FileRef | None = None
-    vehicle_text: str | None = None  # the vehicle file as the spec wrote it (part of the key)
-
-    @property
-    def label(self) -> str:
-        return " ".join(self.items) if self.items else "scenario"
-
-
-@dataclass(frozen=True)
-class FaultsValue:
-    texts: tuple[str, ...] = ()
-    faults: tuple[ThrusterFault, ...] = ()
-
-    @property
-    def label(self) -> str:
-        return ", ".join(self.texts) if self.texts else "none"
-
-
-@dataclass(frozen=True)
-class ControllerValue:
-    """``overrides_json``: the [nmpc] overrides as canonical JSON (hashable; ``overrides`` is the dict)."""
-
-    overrides_json: str = "{}"
-    label_text: str = "default"
-
-    @property
-    def overrides(self) -> dict[str, Any]:
-        return json.loads(self.overrides_json)
-
-    @property
-    def label(self) -> str:
-        return self.label_text
-
-    def set_args(self) -> list[str]:
-        return [f"{k}={toml_value(v)}" for k, v in self.overrides.items()]
-
-
-def toml_value(value: Any) -> str:
-    """A value as TOML text that ``companion.config.parse_overrides`` reads back exactly."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        return repr(value) if math.isfinite(value) else ("nan" if math.isnan(value) else
-                                                          ("inf" if value > 0 else "-inf"))
-    if isinstance(value, str):
-        return json.dumps(value)
-    if isinstance(value, list):
-        return "[" + ", ".join(toml_value(v) for v in value) + "]"
-    raise TypeError(f"cannot write {value!r} as a TOML value")
-
-
-@dataclass(frozen=True)
-class RunSettings:
-    max_wall_s: float
-    max_time_s: float = 3000.0
-    phases: int | None = None
-
-
-@dataclass(frozen=True)
-class ProjectFiles:
-    """The configuration every run reads from the project's config/ (its checksums are in every key)."""
-
-    vehicle: FileRef
-    controller: FileRef
-
-    @classmethod
-    def current(cls) -> ProjectFiles:
-        return cls(FileRef.of(CONFIG_DIR / "vehicle.toml"), FileRef.of(CONFIG_DIR / "controller.toml"))
-
-
-# ----- a run --------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Run:
-    """One closed-loop run of the campaign: what is sent to a worker (plain, picklable data)."""
-
-    index: int
-    mission: MissionValue
-    model: ModelValue
-    scenario: ScenarioValue
-    seed: int | None
-    plant: PlantValue
-    faults: FaultsValue
-    controller: ControllerValue
-    settings: RunSettings
-    project: ProjectFiles
-    key: str = ""
-
-    def factors(self) -> dict[str, Any]:
-        """The run's value of each factor, as the results and the report label them."""
-        return {"mission": self.mission.arg, "model": self.model.arg, "scenario": self.scenario.arg,
-                "seed": self.seed, "plant": self.plant.label, "faults": self.faults.label,
-                "controller": self.controller.label}
-
-    def config(self) -> dict[str, Any]:
-        """Everything the run's result depends on (file contents as checksums): the key is its hash."""
-        s = self.settings
-        return {
-            "key_version": KEY_VERSION,
-            "mission": {"spec": self.mission.text, "sha256": self.mission.file.sha256},
-            "model": {"spec": self.model.text, "sha256": self.model.file.sha256 if self.model.file else None},
-            "scenario": {"spec": self.scenario.text, "sha256": self.scenario.file.sha256,
-                         "vehicle_sha256": self.scenario.vehicle.sha256 if self.scenario.vehicle else None},
-            "seed": self.seed,
-            "plant": None if self.plant.spec is None else {
-                **self.plant.spec.as_dict(),
-                "vehicle": self.plant.vehicle_text,
-                "vehicle_sha256": self.plant.vehicle.sha256 if self.plant.vehicle else None},
-            "faults": [[f.axis, f.kind, f.start_s, f.value] for f in self.faults.faults],
-            "controller": self.controller.overrides,
-            "max_time_s": s.max_time_s,
-            "phases": s.phases,
-            "project": {"vehicle.toml": self.project.vehicle.sha256,
-                        "controller.toml": self.project.controller.sha256},
-        }
-
-    def compute_key(self) -> str:
-        text = json.dumps(self.config(), sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(text.encode()).hexdigest()[:20]
-
-    def command_args(self) -> list[str]:
-        """``companion simulate ...`` that flies exactly this run and prints its figures (JSON)."""
-        args = ["companion", "simulate", "--model", self.model.arg, "--scenario", self.scenario.arg,
-                "--mission", self.mission.arg]
-        if self.seed is not None:
-            args += ["--seed", str(self.seed)]
-        for item in self.plant.items:
-            args += ["--plant", item]
-        for text in self.faults.texts:
-            args += ["--fault", text]
-        for item in self.controller.set_args():
-            args += ["--set", item]
-        args += ["--max-time", repr(self.settings.max_time_s)]
-        if self.settings.phases is not None:
-            args += ["--phases", str(self.settings.phases)]
-        return args + ["--json"]
-
-    def command(self) -> str:
-        return shlex.join(self.command_args())
-
-
-# ----- the spec -----------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class CampaignSpec:
-    path: str
-    sha256: str
-    name: str
-    description: str
-    settings: RunSettings
-    values: dict[str, tuple[Any, ...]]  # factor name -> its values (MissionValue, ..., int | None, ...)
-    runs: tuple[Run, ...]
-    product_size: int
-    collapsed: int  # combinations that were the same run as another (seeds of a scenario without disturbance)
-
-    def phase_names(self) -> list[str]:
-        """Every phase name flown by some run, in mission order (the results table's columns)."""
-        names: list[str] = []
-        for mv in self.values["mission"]:
-            phases = mv.mission.phases[: self.settings.phases] if self.settings.phases else mv.mission.phases
-            for p in phases:
-                if p.name not in names:
-                    names.append(p.name)
-        return names
 
 
 def load_spec(path: str | Path) -> CampaignSpec:
@@ -329,8 +108,8 @@ def load_spec(path: str | Path) -> CampaignSpec:
                 raise root.section("run").error(
                     "phases", f"{settings.phases} is more than mission {mv.text!r}'s {len(mv.mission.phases)} phases")
     sel = root.section("select", optional=True)
-    combos, product_size = _select(sel, values)
-    sample = _sample_settings(sel)
+    combos, product_size = selected(sel, values)
+    sample = sample_settings(sel)
     sel.done()
     root.done()
     runs: list[Run] = []
@@ -579,96 +358,3 @@ def _controller(raw: Any, models: tuple[ModelValue, ...], sec: Section, key: str
         return ControllerValue()
     value = ControllerValue(json.dumps(raw, sort_keys=True), "")
     return dataclasses.replace(value, label_text=" ".join(value.set_args()))
-
-
-# ----- which combinations ---------------------------------------------------------------------------
-def _matcher(factor: str, values: tuple[Any, ...], raw: Any, sec: Section, key: str) -> int:
-    """The index of the factor's value that an include / exclude entry names."""
-    for i, v in enumerate(values):
-        if factor in ("mission", "model", "scenario"):
-            if raw in (v.text, v.arg):
-                return i
-        elif factor == "seed":
-            if raw == v and not isinstance(raw, bool):
-                return i
-        elif factor == "plant":
-            if raw == v.label or (isinstance(raw, dict) and _canonical(raw) == _canonical(_plant_raw(v))):
-                return i
-        elif factor == "faults":
-            texts = tuple([raw] if isinstance(raw, str) else raw) if isinstance(raw, (str, list)) else None
-            if raw == v.label or texts == v.texts or (texts == ("none",) and not v.texts):
-                return i
-        elif factor == "controller":
-            if raw == v.label or (isinstance(raw, dict) and _canonical(raw) == _canonical(v.overrides)):
-                return i
-    shown = [("-" if v is None else v) if factor == "seed" else getattr(v, "text", None) or v.label for v in values]
-    raise sec.error(key, f"{raw!r} is not one of the campaign's {factor} values: {', '.join(map(str, shown))}")
-
-
-def _canonical(raw: Any) -> str:
-    """JSON with sorted keys and integers as floats (``mass = 1`` is ``mass = 1.0``)."""
-    def norm(v: Any) -> Any:
-        if isinstance(v, dict):
-            return {k: norm(x) for k, x in v.items()}
-        if isinstance(v, list):
-            return [norm(x) for x in v]
-        return float(v) if isinstance(v, int) and not isinstance(v, bool) else v
-
-    return json.dumps(norm(raw), sort_keys=True)
-
-
-def _plant_raw(v: PlantValue) -> dict[str, Any]:
-    """The plant table back from its ``--plant`` items (for matching an include entry's table)."""
-    out: dict[str, Any] = {}
-    for item in v.items:
-        k, _, text = item.partition("=")
-        if k == "vehicle":
-            out[k] = v.vehicle_text
-        else:
-            nums = [float(t) for t in text.split(",")]
-            out[k] = nums if len(nums) > 1 else nums[0]
-    return out
-
-
-def _entries(sel: Section, name: str, values: dict[str, tuple[Any, ...]]) -> list[dict[int, int]]:
-    raw = sel.raw(name, [])
-    if not isinstance(raw, list):
-        raise sel.error(name, f"expected a list of tables such as {{ model = \"nn1\" }}, got {raw!r}")
-    out = []
-    for j, entry in enumerate(raw):
-        es = Section(entry, sel.source, f"select.{name}[{j}]")
-        if isinstance(entry, dict) and not entry:
-            raise es.error("<table>", "an empty entry matches every run; name at least one factor")
-        pos: dict[int, int] = {}
-        for fi, factor in enumerate(FACTOR_NAMES):
-            if es.has(factor):
-                pos[fi] = _matcher(factor, values[factor], es.raw(factor), es, factor)
-        es.done()
-        out.append(pos)
-    return out
-
-
-def _select(sel: Section, values: dict[str, tuple[Any, ...]]) -> tuple[list[tuple[int, ...]], int]:
-    sizes = [len(values[n]) for n in FACTOR_NAMES]
-    product_size = math.prod(sizes)
-    include = _entries(sel, "include", values)
-    exclude = _entries(sel, "exclude", values)
-    if product_size > MAX_PRODUCT:
-        raise ConfigError(sel.source, "factors", f"{product_size} combinations: more than {MAX_PRODUCT}; "
-                                                 "split the campaign or use fewer values")
-
-    def matches(combo: tuple[int, ...], entry: dict[int, int]) -> bool:
-        return all(combo[fi] == vi for fi, vi in entry.items())
-
-    combos = [c for c in itertools.product(*(range(s) for s in sizes))
-              if (not include or any(matches(c, e) for e in include)) and not any(matches(c, e) for e in exclude)]
-    return combos, product_size
-
-
-def _sample_settings(sel: Section) -> tuple[int, int] | None:
-    """(N, seed) of ``sample = N`` / ``seed = S``; None without a sample."""
-    if not sel.has("sample"):
-        if sel.has("seed"):
-            raise sel.error("seed", "the seed of a sample: give sample = N with it")
-        return None
-    return sel.integer("sample", minimum=1), sel.integer("seed", 0, minimum=0)
