@@ -169,6 +169,9 @@ class MissionCounters:
 class MissionServer:
     """Answers the mission protocol on ``ep`` (our system/component) for ground stations.
 
+    About 23 methods in one class: one ``_on_<message>`` handler per MISSION_* message (dispatched by
+    name from :meth:`handle`, most a few lines), all over one upload's state behind one lock.
+
     Args:
         check_item: raises PlanError if one item cannot be flown (called as it arrives).
         check_mission: raises PlanError if the whole list cannot (called before it is accepted).
