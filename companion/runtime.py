@@ -155,6 +155,7 @@ class Companion(Requests, ControlLoop):
         self.exit_on_complete = False
         self._pending: concurrent.futures.Future | None = None  # an overrunning solve, still running
         self._pending_sent: tuple[float, np.ndarray] = (0.0, np.zeros(4))  # (its sample's t, what was sent)
+        self._to_report = None  # (sample, TickOutput) of the tick whose telemetry goes out after its command
         self._last_plan: np.ndarray | None = None
         self._plan_age = 0
         self.supervisor = Supervisor(SOLVER_SWAP_AFTER, SOLVER_SAFE_AFTER, SAFE_RETRY_TICKS)

@@ -23,7 +23,7 @@ from companion.app.supervisor import (
     SwapBackend,
     Text,
 )
-from companion.protocol.enums import Mode, MavResult
+from companion.protocol.enums import MavResult, Mode
 
 
 def kinds(actions):

@@ -191,6 +191,7 @@ class ControlLoop:
                         command = np.zeros(4)
                         self.ap.record_command(sample.t, command)
                     if out is not None and out.finished:
+                        self._report_tick()  # its events first, then the end of the mission
                         self.completed = not self.ap.runner.failed
                         if self.exit_on_complete:
                             self.finished = True
@@ -204,6 +205,7 @@ class ControlLoop:
                 self.counters.refreshes += 1
             self._send(command)
             last_sent = time.monotonic()
+            self._report_tick()
 
     def _telemetry(self, sample: StateSample, out) -> None:
         """Every tick: the phase events, then the figures (app/telemetry.py)."""
@@ -307,12 +309,20 @@ class ControlLoop:
             if self.safe_mode is not None:
                 return np.zeros(4), out  # still failing: neutral
             self._last_plan, self._plan_age = res.plan, 0
+        self._to_report = (sample, out)  # after the command has gone out (_report_tick)
+        return out.tau, out
+
+    def _report_tick(self) -> None:
+        """The tick's telemetry, log record and progress: after its command went out, so that they do not
+        delay it (the sample-to-command time is what the vehicle sees)."""
+        if self._to_report is None:
+            return
+        (sample, out), self._to_report = self._to_report, None
         self._telemetry(sample, out)
         if self.log is not None and not out.finished:
             self.log(sample, out, self.output.applied(out.tau), 1e3 * (time.monotonic() - sample.rx_time))
         if self.progress is not None and self.counters.ticks % max(1, int(50 / self.T)) == 0:
             self.progress(sample.t, out.phase_name)
-        return out.tau, out
 
     def _shutdown(self) -> None:
         try:
