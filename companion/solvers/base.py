@@ -118,13 +118,18 @@ def excess(rows: Iterable[Row]) -> float:
     """The largest violation over ``rows`` (0 when every row holds; NaN when any value is NaN)."""
     worst = 0.0
     for values, lower, upper in rows:
-        for e in (None if lower is None else float(_max(lower - values, initial=0.0)),
-                  None if upper is None else float(_max(values - upper, initial=0.0))):
-            if e is None:
-                continue
-            if math.isnan(e):
-                return e
-            worst = max(worst, e)
+        if lower is not None:
+            e = float(_max(lower - values, initial=0.0))
+            if not e <= worst:
+                if e != e:  # NaN
+                    return e
+                worst = e
+        if upper is not None:
+            e = float(_max(values - upper, initial=0.0))
+            if not e <= worst:
+                if e != e:
+                    return e
+                worst = e
     return worst
 
 
@@ -152,8 +157,8 @@ def check_solution(x, backend: str, problem: ProblemOrBuilder, *, failure: str |
     if failure is not None or x is None:
         raise QPError(f"no solution ({failure or 'infeasible or not converged'})", _built(problem), backend)
     x = np.asarray(x, dtype=float)
-    n = problem.n if isinstance(problem, QPProblem) else None
-    if x.ndim != 1 or (n is not None and x.shape[0] != n) or not np.isfinite(x).all():
+    # x @ x is not finite when an entry is not (or beyond 1e154, no answer to these problems either).
+    if x.ndim != 1 or (isinstance(problem, QPProblem) and x.shape[0] != problem.n) or not math.isfinite(x @ x):
         raise QPError("returned a non-finite or malformed solution", _built(problem), backend)
     worst = excess(rows(x) if rows is not None else problem_rows(_built(problem), x))
     if not worst <= FEASIBILITY_TOL:  # also NaN
