@@ -205,15 +205,15 @@ class ControlLoop:
                 self.counters.refreshes += 1
             self._send(command)
             last_sent = time.monotonic()
-            self._report_tick()
+            self._report_tick(last_sent)
 
-    def _telemetry(self, sample: StateSample, out) -> None:
+    def _telemetry(self, sample: StateSample, out, solve_ms: float) -> None:
         """Every tick: the phase events, then the figures (app/telemetry.py)."""
         self.telemetry.observer_bound(out.at_bound, self.ap.observer.bound)
         self._report_events(out)
         item = self.gcs.missions.current if self.gcs is not None and self.mode == MODE_AUTO else -1
         phase = out.phase if self._in_mission else -1  # -1: not in a mission phase (a hold)
-        self.telemetry.tick(sample, out, self.mode, phase, item, self.output.applied(out.tau))
+        self.telemetry.tick(sample, out, self.mode, phase, item, self.output.applied(out.tau), solve_ms)
 
     def _solver_health(self, ok: bool) -> None:
         """A tick's solve, usable or not, to the supervisor (backend swap, safe mode, recovery)."""
@@ -312,15 +312,16 @@ class ControlLoop:
         self._to_report = (sample, out)  # after the command has gone out (_report_tick)
         return out.tau, out
 
-    def _report_tick(self) -> None:
-        """The tick's telemetry, log record and progress: after its command went out, so that they do not
-        delay it (the sample-to-command time is what the vehicle sees)."""
+    def _report_tick(self, sent_at: float | None = None) -> None:
+        """The tick's telemetry, log record and progress: after its command went out (at ``sent_at``), so
+        that they do not delay it. Its solve_ms is the sample-to-command time, what the vehicle sees."""
         if self._to_report is None:
             return
         (sample, out), self._to_report = self._to_report, None
-        self._telemetry(sample, out)
+        solve_ms = 1e3 * ((time.monotonic() if sent_at is None else sent_at) - sample.rx_time)
+        self._telemetry(sample, out, solve_ms)
         if self.log is not None and not out.finished:
-            self.log(sample, out, self.output.applied(out.tau), 1e3 * (time.monotonic() - sample.rx_time))
+            self.log(sample, out, self.output.applied(out.tau), solve_ms)
         if self.progress is not None and self.counters.ticks % max(1, int(50 / self.T)) == 0:
             self.progress(sample.t, out.phase_name)
 

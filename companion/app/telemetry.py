@@ -42,14 +42,13 @@ class Telemetry:
             f"{a} ({bound['XYZN'.index(a)]:.1f})" for a in axes) + ": trim/ballast or [observer] bounds",
             mav.MAV_SEVERITY_WARNING)
 
-    def tick(self, sample, out, mode: int, phase: int, item: int, applied: np.ndarray) -> None:
+    def tick(self, sample, out, mode: int, phase: int, item: int, applied: np.ndarray, solve_ms: float) -> None:
         """A tick's figures; ``phase`` -1 and ``item`` -1 outside a mission, ``applied``: the command
-        as the output will apply it (quantised)."""
+        as the output will apply it (quantised), ``solve_ms``: from the sample's arrival to its command."""
         gcs = self.gcs
         # On the vehicle's clock: to the ground station we and the relayed telemetry are one system.
         t_ms = int(1e3 * sample.t) & 0xFFFFFFFF
         err = float(np.linalg.norm(sample.x[:3] - out.reference[:3]))
-        solve_ms = 1e3 * (time.monotonic() - sample.rx_time)
         self.solve_s += 0.1 * (1e-3 * solve_ms - self.solve_s)
         values = {b"solve_ms": solve_ms,
                   b"sqp_it": float(out.result.iterations if out.result is not None else 0)}
