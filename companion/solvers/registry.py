@@ -103,6 +103,10 @@ _BY_NAME = {b.name: b for b in CATALOGUE}
 _ALIASES = {alias: b.name for b in CATALOGUE for alias in b.aliases}
 _BY_NUMBER = {b.number: b for b in CATALOGUE}
 assert len(_BY_NUMBER) == len(CATALOGUE), "a backend number is used twice"
+assert all(set(b.fallback) <= set(b.formulations) for b in CATALOGUE), "a fallback for a formulation it cannot solve"
+#: Per formulation, the backends it may swap to, in order (installed or not).
+_FALLBACK = {f: tuple(b.name for b in sorted((b for b in CATALOGUE if f in b.fallback), key=lambda b: b.fallback[f]))
+             for f in FORMULATIONS}
 
 
 @cache
@@ -203,9 +207,7 @@ def fallback_order(formulation: str, current: str) -> list[str]:
     horizon would be the slowest choice), a condensed one to the dense solvers first.
     """
     current = canonical(current)
-    ranked = [(b.fallback[formulation], b.name) for b in installed()
-              if formulation in b.fallback and formulation in b.formulations and b.name != current]
-    return [name for _, name in sorted(ranked)]
+    return [name for name in _FALLBACK.get(formulation, ()) if name != current and _entry(name) is not None]
 
 
 def solve(problem: QPProblem, backend: str) -> QPSolution:
