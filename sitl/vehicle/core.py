@@ -263,21 +263,16 @@ class SitlVehicle(SimParameters, Commands):
         if target not in (0, self.opt.system_id):
             self._forward(rx)
             return
-        if target == 0 and kind not in ("RC_CHANNELS_OVERRIDE", "MANUAL_CONTROL"):
+        encoding = thrust.BY_MESSAGE.get(kind)  # a thrust demand, in any encoding the registry knows
+        if target == 0 and encoding is None:
             self._forward(rx)
         if self.param_server.handle(rx):
             return
-        if kind == "RC_CHANNELS_OVERRIDE":
+        if encoding is not None:
             if target != self.opt.system_id or not self._is_gcs(msg.get_srcSystem()):
                 self.rx_ignored += 1
                 return
-            chans = [getattr(msg, f"chan{i}_raw") for i in range(1, 19)]
-            self._take_demand(thrust.from_rc_channels(chans, self.demand))
-        elif kind == "MANUAL_CONTROL":
-            if target != self.opt.system_id or not self._is_gcs(msg.get_srcSystem()):
-                self.rx_ignored += 1
-                return
-            self._take_demand(thrust.from_manual_control(msg.x, msg.y, msg.z, msg.r))
+            self._take_demand(encoding.decode(msg, self.demand))
         elif kind in ("COMMAND_LONG", "COMMAND_INT"):
             self._command(rx)
         elif kind == "SET_MODE":
