@@ -588,10 +588,14 @@ def test_mavsdk_mission_plugin_items_accepted_and_first_item_flown(tmp_path):
         await s.wait(lambda: any("is home and is not flown" in t for t in s.texts), 10,
                      "the STATUSTEXT saying that item 0 is home")
         plan = MissionPlan([item(home.latitude_deg, home.longitude_deg, False, nan), a_item, b_item])
-        try:  # with a first item for home
-            await asyncio.wait_for(s.drone.mission.upload_mission(plan), 30)
-        except MissionError as e:
-            raise AssertionError(f"mission.upload_mission refused: {e}" + s.context()) from None
+        for attempt in range(10):  # with a first item for home
+            try:
+                await asyncio.wait_for(s.drone.mission.upload_mission(plan), 30)
+                break
+            except MissionError as e:  # MAVSDK answers BUSY for a moment after its previous transfer
+                if not str(e).startswith("BUSY") or attempt == 9:
+                    raise AssertionError(f"mission.upload_mission refused: {e}" + s.context()) from None
+                await asyncio.sleep(0.5)
         back = await asyncio.wait_for(s.drone.mission_raw.download_mission(), 30)
         assert [it.command for it in back][1:] == [16, 178, 16], [str(it) for it in back]
         assert all(math.isnan(it.param4) for it in back if it.command == 16), [str(it) for it in back]
