@@ -9,10 +9,10 @@ from typing import Any
 
 from companion.core.mission import Mission
 from companion.core.nmpc import FORMULATIONS, MAX_INPUT_DELAY_S, NMPCSettings
-from companion.core.qp import check_backend
 from companion.core.references import SetpointSpec, TrajectorySpec
 from companion.core.schema import ConfigError, Section
 from companion.core.vehicle import VehicleParams
+from companion.solvers import check_backend
 
 #: The repository's config/ folder (also used when the package is installed in editable mode).
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"

@@ -210,7 +210,8 @@ class SupervisedTicks:
             out, usable = None, False
             self.texts.append(f"tick at t={t:.2f} s failed: {exc!r}; shifted previous plan")
         s = ap.settings
-        for act in self.sup.step(Solved(usable, s.qp_backend, tuple(fallback_order(s.formulation, s.qp_backend)))):
+        alternatives = () if usable else tuple(fallback_order(s.formulation, s.qp_backend))
+        for act in self.sup.step(Solved(usable, s.qp_backend, alternatives)):
             if isinstance(act, Text):
                 self.texts.append(act.text)
             elif isinstance(act, Count):

@@ -16,7 +16,7 @@ def test_bench_mpc_shape_and_figures(tmp_path):
         peers += ("casadi-ipopt",)
     except ImportError:
         pass
-    from companion.core import hpipm
+    from companion.solvers import hpipm
 
     backends = ("daqp", "piqp") + (("hpipm",) if hpipm.available() else ())
     res = bench_mpc.run(models=("nn1",), horizons=(10, 20), backends=backends, phase3_s=22.0,
@@ -69,7 +69,7 @@ def test_unknown_peer_is_an_error():
 @pytest.mark.parametrize("backend,formulation", [("daqp", "condensed"), ("piqp", "sparse"), ("hpipm", "sparse")])
 def test_rk4_peer_flies_any_valid_pair(backend, formulation):
     """Whichever pair is fastest on the machine (HPIPM: sparse only), the RK4 peer can fly it."""
-    from companion.core import hpipm
+    from companion.solvers import hpipm
 
     if backend == "hpipm" and not hpipm.available():
         pytest.skip("HPIPM not installed")

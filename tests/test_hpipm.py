@@ -1,4 +1,4 @@
-"""HPIPM by stage (companion.core.hpipm) as the sparse formulation's QP backend."""
+"""HPIPM by stage (companion.solvers.hpipm) as the sparse formulation's QP backend."""
 
 from dataclasses import replace
 
@@ -6,11 +6,10 @@ import numpy as np
 import pytest
 
 from companion.config import load_controller, load_mission
-from companion.core import hpipm
 from companion.core.nmpc import NNSQP, NMPCSettings, _HpipmQP, sparse_step_qp
-from companion.core.qp import QPError, check_backend, controller_backends, solve
 from companion.models_io import MODELS_DIR, load_model
 from companion.sim import simulate
+from companion.solvers import QPError, check_backend, controller_backends, hpipm, solve
 from tests.conftest import random_states
 
 pytestmark = pytest.mark.skipif(not hpipm.available(), reason="no libhpipm.so (the 'fast' extra: casadi)")

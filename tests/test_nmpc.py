@@ -3,9 +3,9 @@ import pytest
 
 from companion.config import load_controller, load_mission
 from companion.core.nmpc import NNSQP, NMPCSettings, condense
-from companion.core.qp import QPProblem, available_backends, controller_backends, solve
 from companion.models_io import MODELS_DIR, load_model
 from companion.sim import simulate
+from companion.solvers import QPProblem, available_backends, controller_backends, solve
 from tests.conftest import random_states
 
 
@@ -150,7 +150,7 @@ SPARSE_BACKENDS = [b for b in ("osqp", "clarabel", "piqp", "proxqp", "highs") if
 def test_sparse_formulation_gives_the_condensed_step(nn2, params, backend):
     """States as variables (banded) or eliminated (dense): the same QP, the same step dU."""
     from companion.core.nmpc import build_condensed_qp, build_sparse_qp, with_input_bounds
-    from companion.core.qp import scale_variables
+    from companion.solvers import scale_variables
 
     rng = np.random.default_rng(3)
     N, m = 8, 4
@@ -185,7 +185,7 @@ def test_sparse_formulation_tracks_like_condensed():
 
 
 def test_qp_answer_that_breaks_a_constraint_is_refused():
-    from companion.core.qp import QPError, constraint_excess
+    from companion.solvers import QPError, constraint_excess
 
     prob = QPProblem(P=np.eye(2), q=np.array([-1.0, -1.0]), G=np.array([[1.0, 1.0]]), h=np.array([1.0]))
     assert constraint_excess(prob, np.array([0.5, 0.5])) == 0.0
@@ -201,7 +201,7 @@ def test_sparse_and_condensed_ticks_agree(nn2, params, case, monkeypatch):
     """The banded QP (kept CSC, PIQP kept between QPs; or HPIPM by stage) and the condensed one (DAQP on
     kept arrays) are the same problem: the same plan, also where the velocity bounds and the trust
     region are active. HPIPM runs at tight tolerances here; its defaults are checked in test_hpipm."""
-    from companion.core import hpipm
+    from companion.solvers import hpipm
 
     monkeypatch.setattr(hpipm, "SETTINGS", dict(hpipm.SETTINGS, mode="balance", tol_stat=1e-10, tol_eq=1e-12,
                                                  tol_ineq=1e-12, tol_comp=1e-12))

@@ -78,7 +78,7 @@ def test_a_start_run_ends_once_with_its_reason():
     sup = Supervisor(start_run=True)
     acts = sup.step(Disarmed("the ground station"))
     assert acts == [EndRun("disarmed by the ground station: the mission cannot complete")]
-    assert sup.step(Restarted(10.0, 0.1))[-1:] != [EndRun(sup.ended)]  # ended already: no second EndRun
+    assert not any(isinstance(a, EndRun) for a in sup.step(Restarted(10.0, 0.1)))  # ended already: no second
     sup = Supervisor(start_run=True)
     acts = sup.step(Restarted(10.0, 0.1))
     assert isinstance(acts[-1], EndRun) and "restarted" in acts[-1].reason

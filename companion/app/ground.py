@@ -182,9 +182,10 @@ class GroundLink:
         except Exception:  # noqa: BLE001 - a message we cannot re-pack is dropped, not fatal
             pass
 
-    def statustext(self, text: str, severity: int) -> None:
+    def statustext(self, text: str, severity: int, to: Address | None = None) -> None:
+        """A STATUSTEXT (in chunks when long) to every ground station, or to ``to`` alone."""
         for msg in mavlink.statustext_chunks(self.ep, text, severity):
-            self.ep.send(msg)
+            self.ep.send(msg, to)
 
     def send(self, msg) -> None:
         self.ep.send(msg)
@@ -326,8 +327,7 @@ class GroundLink:
         text = (f"system {src[0]}/{src[1]} ignored: not an allowed ground station ({allowed}); "
                 f"set [gcs] allowed_system_ids")
         self.comp.note(text)
-        for msg in mavlink.statustext_chunks(self.ep, text, mav.MAV_SEVERITY_WARNING):
-            self.ep.send(msg, rx.addr)
+        self.statustext(text, mav.MAV_SEVERITY_WARNING, rx.addr)
 
     def ftp_nak(self, rx: Received) -> None:
         """We serve no files: NAK any MAVLink FTP request at once, so that a ground station that tries
@@ -405,19 +405,20 @@ class GroundLink:
 
     def request_message(self, msg_id: int, to: Address) -> int:
         comp = self.comp
+        origin = comp.snapshot().origin
         if msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             self.autopilot_version(to)
         elif msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
             self.heartbeat()
         elif msg_id == mav.MAVLINK_MSG_ID_MISSION_CURRENT:
             comp.post(SendMissionCurrent())
-        elif msg_id == mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN and comp.snapshot().origin is not None:
-            o = comp.snapshot().origin
+        elif msg_id == mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN and origin is not None:
+            o = origin
             self.ep.send(self.ep.encoder.gps_global_origin_encode(int(o.lat_deg * 1e7), int(o.lon_deg * 1e7),
                                                                   int(o.alt_m * 1e3)), to)
-        elif msg_id == mav.MAVLINK_MSG_ID_HOME_POSITION and comp.snapshot().origin is not None:
+        elif msg_id == mav.MAVLINK_MSG_ID_HOME_POSITION and origin is not None:
             # Home is the local frame's origin (where x, y, z = 0): what MAVSDK's telemetry.home() shows.
-            o = comp.snapshot().origin
+            o = origin
             self.ep.send(self.ep.encoder.home_position_encode(
                 int(o.lat_deg * 1e7), int(o.lon_deg * 1e7), int(o.alt_m * 1e3), 0.0, 0.0, 0.0,
                 [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0), to)

@@ -218,7 +218,8 @@ class ControlLoop:
     def _solver_health(self, ok: bool) -> None:
         """A tick's solve, usable or not, to the supervisor (backend swap, safe mode, recovery)."""
         s = self.ap.settings
-        self._do(self.supervisor.step(Solved(ok, s.qp_backend, tuple(fallback_order(s.formulation, s.qp_backend)))))
+        alternatives = () if ok else tuple(fallback_order(s.formulation, s.qp_backend))  # not every tick
+        self._do(self.supervisor.step(Solved(ok, s.qp_backend, alternatives)))
 
     def _do(self, actions) -> None:
         """Carry out the supervisor's actions (the control loop's thread)."""

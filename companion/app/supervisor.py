@@ -25,6 +25,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from companion.protocol.enums import MavResult, MavSeverity, Mode
 
 #: The modes in which thrust goes out (when armed, with a plan).
@@ -49,7 +51,7 @@ class Solved:
     """A tick's solve: ``usable`` (finite, not every QP failed), or not (raised, overran, garbage).
 
     ``backend`` is the one in force; ``alternatives`` the installed ones the registry would swap to,
-    in order (companion.solvers.registry.fallback_order)."""
+    in order (companion.solvers.registry.fallback_order; only read when ``usable`` is False)."""
 
     usable: bool
     backend: str = ""
@@ -119,8 +121,6 @@ def solve_usable(result) -> bool:
     and the thrust is finite (a result of None, a tick with nothing to solve, is usable)."""
     if result is None:
         return True
-    import numpy as np
-
     return bool(result.iterations == 0 or result.qp_failures < result.iterations and np.all(np.isfinite(result.tau)))
 
 

@@ -19,8 +19,8 @@ import numpy as np
 
 from companion.config import load_mission
 from companion.core.mission import Mission
-from companion.core.qp import STRUCTURED, controller_backends
 from companion.sim import simulate
+from companion.solvers import controller_backends, known
 
 HORIZONS = (10, 20, 40, 80, 160)
 
@@ -167,7 +167,7 @@ def run(models=("nn1", "nn2"), horizons=HORIZONS, backends=None, phase3_s: float
                 for backend in backends:
                     if formulation == "sparse" and backend not in SPARSE_CAPABLE:
                         continue
-                    if formulation == "condensed" and backend in STRUCTURED:  # stage-structured: sparse only
+                    if formulation == "condensed" and known(backend).structured:  # stage-structured: sparse only
                         continue
                     if (formulation == "condensed" and backend not in DENSE_SOLVERS
                             and N > CONDENSED_SPARSE_SOLVER_MAX_N):
@@ -231,7 +231,7 @@ def run(models=("nn1", "nn2"), horizons=HORIZONS, backends=None, phase3_s: float
 
 
 def _hpipm_info() -> dict[str, Any]:
-    from companion.core import hpipm
+    from companion.solvers import hpipm
 
     if not hpipm.available():
         return {"available": False}
