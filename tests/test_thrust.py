@@ -72,3 +72,23 @@ def test_error_feedback_mean_is_within_a_fraction_of_a_step(values, k):
     assert np.all(np.abs(sent) <= 1.0)
     assert np.all(np.abs(np.round(sent * 400) - sent * 400) < 1e-9)  # every value is a whole step
     assert np.max(np.abs(sent.mean(axis=0) - n)) <= 1.0 / (400 * k) + 1e-12
+
+
+gains = st.floats(0.1, 1.0)  # ArduSub keeps its joystick gain in [0.1, 1]
+
+
+@given(demands, gains)
+def test_manual_control_through_the_joystick_gain(values, gain):
+    """ArduSub multiplies MANUAL_CONTROL by its joystick gain: sent as demand / gain, the fields never go
+    past +-1000, what ArduSub applies is never more than was intended (up to half a step of the fields),
+    is what was intended where the gain reaches it, and the gain's own fraction of full thrust beyond."""
+    n = np.clip(np.where(np.isfinite(values), values, 0.0), -1.0, 1.0)
+    x, y, z, r = thrust.to_manual_control_gained(np.array(values), gain)
+    assert all(-1000 <= v <= 1000 for v in (x, y, r)) and 0 <= z <= 1000
+    applied = thrust.from_manual_control_gained(x, y, z, r, gain)
+    half_step = 0.5 * gain / np.array([1000.0, 1000.0, 500.0, 1000.0]) + 1e-12
+    assert np.all(np.abs(applied) <= np.abs(n) + half_step)
+    reach = thrust.manual_control_reach(gain)
+    inside = np.abs(n) <= reach
+    assert np.all(np.abs(applied - n)[inside] <= half_step[inside])
+    assert np.allclose(applied[~inside], np.sign(n[~inside]) * reach)

@@ -9,6 +9,9 @@ throttle below neutral.
 - RC_CHANNELS_OVERRIDE: ch5 forward, ch6 lateral, ch3 throttle, ch4 yaw; ``1500 + 400 n`` us, rounded to
   1 us (ch3: ``1500 - 400 n``). One microsecond is 1/400 of full scale.
 - MANUAL_CONTROL: x, y, r = ``1000 n``; z = ``500 - 500 n`` in 0..1000 (ArduSub's reading of z).
+  ArduSub scales it by its joystick gain g (JS_GAIN_DEFAULT, 0.5 by default) before the mixer, so the
+  demand n goes out as ``n / g`` (:func:`to_manual_control_gained`), saturating at +-1000: only the
+  fraction g of full thrust is reachable that way (:func:`manual_control_reach`).
 - DroneCAN esc.RawCommand: ``8191 n`` as int14 per axis (actuator order X, Y, Z, N).
 - DroneCAN actuator.ArrayCommand: the force itself (command_type 2, N / N m) as float16.
 
@@ -87,6 +90,36 @@ def to_manual_control(n: np.ndarray) -> tuple[int, int, int, int]:
 
 def from_manual_control(x: int, y: int, z: int, r: int) -> np.ndarray:
     return np.clip(np.array([x / MANUAL_SPAN, y / MANUAL_SPAN, (500 - z) / 500.0, r / MANUAL_SPAN]), -1.0, 1.0)
+
+
+#: ArduSub keeps its joystick gain in [0.1, 1] (ArduSub/joystick.cpp, init_joystick).
+JS_GAIN_MIN, JS_GAIN_MAX = 0.1, 1.0
+
+
+def joystick_gain(gain: float) -> float:
+    """The gain ArduSub applies to MANUAL_CONTROL for a JS_GAIN_DEFAULT of ``gain`` (kept in [0.1, 1]);
+    ValueError for one that is not a finite number above 0."""
+    g = float(gain)
+    if not (np.isfinite(g) and g > 0.0):
+        raise ValueError(f"joystick gain must be a finite number > 0, got {gain!r}")
+    return min(max(g, JS_GAIN_MIN), JS_GAIN_MAX)
+
+
+def to_manual_control_gained(n: np.ndarray, gain: float) -> tuple[int, int, int, int]:
+    """Demand -> the MANUAL_CONTROL that ArduSub, scaling it by its joystick ``gain``, applies as that
+    demand: ``n / gain``, saturated at +-1000 (z at 0 / 1000) where the gain cannot reach it."""
+    v = np.where(np.isfinite(n), np.asarray(n, dtype=float), 0.0)
+    return to_manual_control(np.clip(np.clip(v, -1.0, 1.0) / joystick_gain(gain), -1.0, 1.0))
+
+
+def from_manual_control_gained(x: int, y: int, z: int, r: int, gain: float) -> np.ndarray:
+    """The demand ArduSub applies for a MANUAL_CONTROL: the fields' demand scaled by its joystick ``gain``."""
+    return joystick_gain(gain) * from_manual_control(x, y, z, r)
+
+
+def manual_control_reach(gain: float) -> float:
+    """The fraction of full thrust MANUAL_CONTROL reaches at ArduSub's joystick ``gain``."""
+    return joystick_gain(gain)
 
 
 # ----- DroneCAN -----------------------------------------------------------------------------------
