@@ -18,7 +18,8 @@ def test_heartbeat_arming_and_modes():
         c = Client(v.ep.address)
         try:
             hb = c.wait("HEARTBEAT")
-            assert hb.type == mav.MAV_TYPE_SUBMARINE and hb.autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA
+            # a vehicle without an autopilot (the companion's "auto" profile makes itself the autopilot)
+            assert hb.type == mav.MAV_TYPE_SUBMARINE and hb.autopilot == mav.MAV_AUTOPILOT_INVALID
             assert hb.custom_mode == 19 and not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
             ack = c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
             assert ack.result == mav.MAV_RESULT_ACCEPTED and v.armed

@@ -2,7 +2,7 @@
 
 What it does, as ArduSub does it (see docs/mavlink.md for the full mapping):
 
-- HEARTBEAT at 1 Hz (wall clock) as MAV_TYPE_SUBMARINE / MAV_AUTOPILOT_ARDUPILOTMEGA with ArduSub's
+- HEARTBEAT at 1 Hz (wall clock) as MAV_TYPE_SUBMARINE / MAV_AUTOPILOT_INVALID (a vehicle without an autopilot) with ArduSub's
   mode numbers; arming by MAV_CMD_COMPONENT_ARM_DISARM (param1 1 arms, 0 disarms, anything else is
   UNSUPPORTED, as ArduSub answers it), modes by MAV_CMD_DO_SET_MODE or SET_MODE (custom modes only),
   each answered by COMMAND_ACK. Only MANUAL (19) is simulated: its thrust path is direct.
@@ -16,7 +16,9 @@ What it does, as ArduSub does it (see docs/mavlink.md for the full mapping):
 - The plant (accurate model, disturbance, faults) and run-time fault injection through SIM_*
   parameters over the parameter protocol.
 - Routing: a message from one peer that is not addressed to this vehicle alone is forwarded to the
-  other peers, as ArduPilot routes between its links, so a ground station sees the companion.
+  other peers, as ArduPilot routes between its links, so a ground station sees the companion: one for
+  another system, for another component of this one (the companion beside it as 1/191), or for every
+  component of this system (also handled here).
 
 Clocks. Real time: the vehicle's clock follows the wall clock times SIM_SPEEDUP. Lockstep: after each
 state sample (ODOMETRY, or LOCAL_POSITION_NED when ODOMETRY is off) the clock stops until one thrust

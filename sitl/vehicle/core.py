@@ -204,7 +204,9 @@ class SitlVehicle(SimParameters, Commands):
         self._next_hb = now + 1.0
         base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
         state = mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY
-        self._send(self.ep.encoder.heartbeat_encode(mav.MAV_TYPE_SUBMARINE, mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
+        # MAV_AUTOPILOT_INVALID: a vehicle without an autopilot (the companion is its autopilot: its
+        # "auto" profile, app/profile.py), though it takes ArduSub's mode numbers and commands.
+        self._send(self.ep.encoder.heartbeat_encode(mav.MAV_TYPE_SUBMARINE, mav.MAV_AUTOPILOT_INVALID,
                                                       base, self.mode, state))
 
     # ----- input ------------------------------------------------------------------------------------
@@ -263,9 +265,15 @@ class SitlVehicle(SimParameters, Commands):
         if target not in (0, self.opt.system_id):
             self._forward(rx)
             return
+        component = getattr(msg, "target_component", None)
+        if target == self.opt.system_id and component not in (None, 0, self.opt.component_id):
+            self._forward(rx)  # another component of this system (an onboard computer, 191): routed, not ours
+            return
         encoding = thrust.BY_MESSAGE.get(kind)  # a thrust demand, in any encoding the registry knows
         if target == 0 and encoding is None:
             self._forward(rx)
+        elif target == self.opt.system_id and component in (None, 0):
+            self._forward(rx)  # to every component of this system, as ArduPilot routes it (and ours too)
         if self.param_server.handle(rx):
             return
         if encoding is not None:
