@@ -5,11 +5,8 @@ encoder built, then against ArduSub's own SITL (tests/ardusub_rig.py): a mission
 from __future__ import annotations
 
 import math
-import queue
 import struct
-import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -20,7 +17,7 @@ from companion.link.mavlink import Received, mav
 from companion.link.mission_client import MissionDownload, MissionWatch, mission_id_of, opaque_id_of
 from companion.link.missions import item_from_int
 from tests import ardusub_rig
-from tests.ardusub_rig import MAVPROXY, stop_group
+from tests.ardusub_rig import MAVPROXY, Console, write_wpl
 
 AP = (1, 1)
 US = (1, 191)
@@ -291,65 +288,6 @@ def test_rig_routes_between_its_routers(ardusub):
     finally:
         gcs.close()
         comp.close()
-
-
-class Console:
-    """MAVProxy's console over pipes (a line reader thread; bounded waits)."""
-
-    def __init__(self, cmd: list[str], cwd: Path) -> None:
-        self.proc = subprocess.Popen(cmd, cwd=cwd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True, bufsize=1, start_new_session=True)
-        self.lines: queue.Queue[str] = queue.Queue()
-        self.all: list[str] = []
-        threading.Thread(target=self._pump, daemon=True).start()
-
-    def _pump(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.all.append(line.rstrip())
-            self.lines.put(line.rstrip())
-
-    def send(self, line: str) -> None:
-        assert self.proc.stdin is not None
-        self.proc.stdin.write(line + "\n")
-        self.proc.stdin.flush()
-
-    def expect(self, pattern: str, timeout: float = 30.0) -> str:
-        import re
-
-        rx = re.compile(pattern)
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            try:
-                line = self.lines.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            if rx.search(line):
-                return line
-        raise AssertionError(f"MAVProxy never printed /{pattern}/ within {timeout:g} s; last lines:\n"
-                             + "\n".join(self.all[-30:]))
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                self.send("exit")
-                self.proc.wait(timeout=5)
-            except (OSError, subprocess.TimeoutExpired):
-                pass
-        stop_group(self.proc)
-
-
-HOME_LINE = "0\t1\t0\t16\t0\t0\t0\t0\t33.810313\t-118.393867\t0.000000\t1"
-
-
-def write_wpl(path: Path, waypoints: list[tuple[float, float, float]]) -> Path:
-    """A QGC WPL 110 file: home, then NAV_WAYPOINTs in MAV_FRAME_GLOBAL_RELATIVE_ALT_INT (6)."""
-    lines = ["QGC WPL 110", HOME_LINE]
-    for i, (lat, lon, alt) in enumerate(waypoints, start=1):
-        lines.append(f"{i}\t0\t{mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}\t{mav.MAV_CMD_NAV_WAYPOINT}\t0\t0\t0\t0\t"
-                     f"{lat:.7f}\t{lon:.7f}\t{alt:.6f}\t1")
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 FIRST = [(33.8104130, -118.3937670, -2.0), (33.8105130, -118.3935670, -5.0), (33.8103130, -118.3934670, 0.0)]

@@ -14,6 +14,7 @@ configuration's choices and :func:`make_output` read it from here.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
@@ -31,7 +32,33 @@ class Output(Protocol):
 
     def applied(self, tau: np.ndarray) -> np.ndarray: ...
 
+    def release(self) -> None: ...
+
     def close(self) -> None: ...
+
+
+#: How long the neutral override stands before the release: ArduSub must run its RC update on it
+#: (measured against its SITL: a release 1 ms after the neutral left the last thrust latched) [s].
+RELEASE_SETTLE_S = 0.1
+
+
+def release_overrides(ep: Endpoint, target: tuple[int, int], settle_s: float = RELEASE_SETTLE_S) -> None:
+    """Give the channels back: one RC_CHANNELS_OVERRIDE at neutral, then one with channels 1-8 at 0
+    (MAVLink's "release this channel back to the RC radio", as ArduPilot's handler takes it; it also
+    ends what MANUAL_CONTROL set, which ArduSub applies as overrides), channels 9-18 untouched.
+
+    Why neutral first: on a vehicle without an RC receiver (a BlueROV2's pilot is MAVLink only)
+    ArduPilot keeps a released channel's last value (RC_Channel::update has nothing else to read), so
+    a bare release would leave the companion's last thrust applied until ArduSub's own failsafe. The
+    neutral is sent once and stands ``settle_s`` (the caller's thread waits), never refreshed: the
+    pilot's next input takes the channels."""
+    neutral = thrust.to_rc_channels([0.0, 0.0, 0.0, 0.0])
+    ep.send(ep.encoder.rc_channels_override_encode(target[0], target[1], *neutral))
+    if settle_s > 0:
+        time.sleep(settle_s)
+    chans = [0] * 8 + [thrust.RC_IGNORE] * 10
+    for _ in range(2):  # UDP: a lost release would leave the channels to RC_OVERRIDE_TIME
+        ep.send(ep.encoder.rc_channels_override_encode(target[0], target[1], *chans))
 
 
 class RcOverrideOutput:
@@ -54,27 +81,56 @@ class RcOverrideOutput:
     def applied(self, tau: np.ndarray) -> np.ndarray:
         return thrust.round_trip(tau, self.name, self.full_scale)
 
+    def release(self) -> None:
+        release_overrides(self.ep, self.target)
+
     def close(self) -> None:
         pass
 
 
 class ManualControlOutput:
-    """MANUAL_CONTROL: x, y, r in +-1000, z in 0..1000 (500 neutral, up)."""
+    """MANUAL_CONTROL: x, y, r in +-1000, z in 0..1000 (500 neutral, up).
+
+    ``gain``: ArduSub's joystick gain (JS_GAIN_DEFAULT; 1.0 when unknown), which it multiplies the
+    fields by: the demand goes out divided by it, so that what ArduSub applies is the demand, up to
+    the fraction ``reachable`` of full thrust (beyond it the fields saturate at +-1000); ``notice``
+    says so once for whoever owns the output (None when everything is reachable).
+    """
 
     name = "manual_control"
 
-    def __init__(self, ep: Endpoint, target: tuple[int, int], full_scale: np.ndarray, dither: bool = True) -> None:
+    def __init__(self, ep: Endpoint, target: tuple[int, int], full_scale: np.ndarray, dither: bool = True,
+                 gain: float = 1.0) -> None:
         self.ep, self.target, self.full_scale = ep, target, np.asarray(full_scale, dtype=float)
+        self.set_gain(gain)
         steps = np.array([thrust.MANUAL_SPAN, thrust.MANUAL_SPAN, 500.0, thrust.MANUAL_SPAN])
         self.dither = thrust.ErrorFeedback(steps) if dither else None
 
+    def set_gain(self, gain: float) -> str | None:
+        """ArduSub's joystick gain, read after the output was made (beside ArduSub, at connection);
+        returns the notice when full thrust is then out of reach (None otherwise)."""
+        self.gain = thrust.joystick_gain(gain)
+        self.reachable = thrust.manual_control_reach(self.gain)
+        self.notice = None if self.reachable >= 1.0 else (
+            f"MANUAL_CONTROL at joystick gain {self.gain:g}: {100 * self.reachable:.0f} % of full thrust reachable")
+        return self.notice
+
+    def _wire(self, tau: np.ndarray) -> np.ndarray:
+        """The fields' demand (before ArduSub's gain) for the force ``tau``, saturated."""
+        return np.clip(thrust.normalise(tau, self.full_scale) / self.gain, -1.0, 1.0)
+
     def send(self, tau: np.ndarray) -> None:
-        n = thrust.normalise(tau, self.full_scale)
-        x, y, z, r = thrust.to_manual_control(self.dither(n) if self.dither is not None else n)
+        w = self._wire(tau)
+        x, y, z, r = thrust.to_manual_control(self.dither(w) if self.dither is not None else w)
         self.ep.send(self.ep.encoder.manual_control_encode(self.target[0], x, y, z, r, 0))
 
     def applied(self, tau: np.ndarray) -> np.ndarray:
-        return thrust.round_trip(tau, self.name, self.full_scale)
+        """What ArduSub applies: the fields as sent, times its gain (saturated where out of reach)."""
+        fields = thrust.to_manual_control(self._wire(tau))
+        return thrust.denormalise(thrust.from_manual_control_gained(*fields, self.gain), self.full_scale)
+
+    def release(self) -> None:
+        release_overrides(self.ep, self.target)
 
     def close(self) -> None:
         pass
@@ -97,24 +153,29 @@ class CanCommandOutput:
     def applied(self, tau: np.ndarray) -> np.ndarray:
         return thrust.round_trip(tau, self.name, self.full_scale)
 
+    def release(self) -> None:
+        self.out.send(np.zeros(4))  # no pilot on the bus: neutral
+
     def close(self) -> None:
         self.out.close()
 
 
-#: ``factory(ep, target, full_scale, can_settings, dither) -> Output``.
+#: ``factory(ep, target, full_scale, can_settings, dither, gain=1.0) -> Output`` (``gain``: ArduSub's
+#: joystick gain, for MANUAL_CONTROL).
 OutputFactory = Callable[..., Output]
 
 
 def _mavlink(cls) -> OutputFactory:
     def factory(ep: Endpoint, target: tuple[int, int], full_scale: np.ndarray, can_settings=None,
-                dither: bool = True) -> Output:
-        return cls(ep, target, full_scale, dither)
+                dither: bool = True, gain: float = 1.0) -> Output:
+        return cls(ep, target, full_scale, dither, gain) if cls is ManualControlOutput else \
+            cls(ep, target, full_scale, dither)
     return factory
 
 
 def _can(kind: str) -> OutputFactory:
     def factory(ep: Endpoint, target: tuple[int, int], full_scale: np.ndarray, can_settings=None,
-                dither: bool = True) -> Output:
+                dither: bool = True, gain: float = 1.0) -> Output:
         from dataclasses import replace
 
         from companion.link.can import CanSettings
@@ -195,6 +256,7 @@ def numbered() -> str:
 
 
 def make_output(name: str, ep: Endpoint, target: tuple[int, int], full_scale: np.ndarray, can_settings=None,
-                dither: bool = True) -> Output:
-    """The transport ``name``; an unknown name is an error that lists the known ones."""
-    return transport(name).factory(ep, target, full_scale, can_settings, dither)
+                dither: bool = True, gain: float = 1.0) -> Output:
+    """The transport ``name``; an unknown name is an error that lists the known ones. ``gain``: ArduSub's
+    joystick gain (JS_GAIN_DEFAULT) for MANUAL_CONTROL, 1.0 when unknown."""
+    return transport(name).factory(ep, target, full_scale, can_settings, dither, gain=gain)

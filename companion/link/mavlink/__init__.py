@@ -39,7 +39,7 @@ from companion.link.mavlink.dialect import (
     pack,
     parse_address,
 )
-from companion.link.mavlink.endpoint import Endpoint, LinkStats, Received
+from companion.link.mavlink.endpoint import Alias, Endpoint, LinkStats, Received
 from companion.link.mavlink.messages import (
     command_long,
     esc_info,
@@ -68,7 +68,7 @@ from companion.link.mavlink.tlog import TlogWriter, read_tlog
 __all__ = [
     "ESC_CONNECTION_TYPE_PPM", "ESC_FAILURE_GENERIC", "ESC_FAILURE_INCONSISTENT_CMD", "ESC_FAILURE_MOTOR_STUCK",
     "GCS_UNSIGNED_OK", "MAX_DATAGRAM", "MSG_SETUP_SIGNING", "SIGNING_EPOCH", "VEHICLE_INBOUND_UNSIGNED_OK",
-    "VEHICLE_UNSIGNED_OK", "Address", "Endpoint", "LinkStats", "MAVError", "Message", "Received", "Refusal",
+    "VEHICLE_UNSIGNED_OK", "Address", "Alias", "Endpoint", "LinkStats", "MAVError", "Message", "Received", "Refusal",
     "SigningError", "TlogWriter", "command_long", "encoder", "esc_info", "esc_status", "finite",
     "key_from_env", "key_from_passphrase", "load_signing_key", "mav", "pack", "param_id", "parse_address",
     "read_tlog", "resolve_signing_key", "signing_timestamp", "statustext", "statustext_chunks",

@@ -281,9 +281,46 @@ class Endpoint:
                     pass
         parser.refusals.clear()
 
+    def alias(self, system_id: int, component_id: int) -> Alias:
+        """The same socket and peers under another MAVLink identity (its own sequence numbers).
+
+        For a message an autopilot takes only from one system id: ArduSub takes RC_CHANNELS_OVERRIDE
+        and MANUAL_CONTROL only from its MAV_GCS_SYSID, while the companion beside it is the vehicle's
+        system id with its own component (docs/ardusub.md)."""
+        return Alias(self, system_id, component_id)
+
     def close(self) -> None:
         self.closed = True
         try:
             self.sock.close()
         except OSError:
             pass
+
+
+class Alias:
+    """An identity on an :class:`Endpoint` (see :meth:`Endpoint.alias`): ``encoder`` and ``send`` as the
+    endpoint's, packed with this identity and sent through the endpoint's socket to its peers."""
+
+    def __init__(self, ep: Endpoint, system_id: int, component_id: int) -> None:
+        self.ep = ep
+        self.encoder = mav.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.encoder.signing = ep.encoder.signing  # one key and one timestamp sequence for the socket
+        self.set_identity(system_id, component_id)
+
+    def set_identity(self, system_id: int, component_id: int) -> None:
+        if not (1 <= system_id <= 255 and 0 <= component_id <= 255):
+            raise ValueError(f"bad MAVLink id {system_id}/{component_id}")
+        self.system_id, self.component_id = system_id, component_id
+        self.encoder.srcSystem, self.encoder.srcComponent = system_id, component_id
+
+    @property
+    def peers(self) -> list[Address]:
+        return self.ep.peers
+
+    def send(self, msg: Message, to: Address | None = None) -> None:
+        ep = self.ep
+        with ep._send_lock:
+            buf = msg.pack(self.encoder)
+            self.encoder.seq = (self.encoder.seq + 1) % 256
+        ep.send_raw(buf, [to] if to is not None else ep.peers)
+        ep.stats.tx_messages += 1
