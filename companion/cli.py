@@ -209,7 +209,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         model=args.model, mission=args.mission, config=args.config, vehicle=args.vehicle,
         transport=args.transport, lockstep=args.lockstep, start=args.start, log_path=args.log,
         summary_path=args.summary, can_interface=args.can_interface, can_channel=args.can_channel,
-        state_source=args.state_source, max_wall_s=args.max_wall, quiet=args.quiet,
+        state_source=args.state_source, profile=args.profile, max_wall_s=args.max_wall, quiet=args.quiet,
         dither=False if args.no_dither else None, tlog_path=args.tlog, gcs=args.gcs, gcs_bind=args.gcs_bind,
         state_dir=args.state_dir, no_gcs=args.no_gcs, signing_key=args.signing_key,
         signing_passphrase_env=args.signing_passphrase_env, sign_vehicle_link=args.sign_vehicle_link or None,
@@ -402,7 +402,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sign the vehicle link too (the vehicle needs the same key)")
     p.add_argument("--state-dir", help="save parameters and the mission here (default [storage] state_dir)")
     p.add_argument("--transport", help="rc_override, manual_control, can_array or can_raw")
-    p.add_argument("--state-source", choices=["odometry", "local_position"], help="override the state source")
+    p.add_argument("--state-source", choices=["auto", "odometry", "local_position"],
+                   help="override the state source (auto: ODOMETRY, else LOCAL_POSITION_NED + ATTITUDE)")
+    p.add_argument("--profile", choices=["auto", "onboard", "autopilot"],
+                   help="beside an autopilot (onboard) or as the vehicle's autopilot; auto: from the vehicle's "
+                        "heartbeat (docs/ardusub.md)")
     p.add_argument("--can-interface", help="python-can interface for can_* (socketcan, virtual, ...)")
     p.add_argument("--can-channel", help="CAN channel (can0, ...)")
     p.add_argument("--lockstep", action="store_true",

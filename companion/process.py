@@ -37,6 +37,7 @@ def run_companion(
     can_interface: str | None = None,
     can_channel: str | None = None,
     state_source: str | None = None,
+    profile: str | None = None,
     max_wall_s: float | None = None,
     quiet: bool = False,
     dither: bool | None = None,
@@ -75,7 +76,7 @@ def run_companion(
     mission_file = (sorted(missions).index(Path(chosen).stem) + 1) if chosen is not None and not start else 0
     cfg = load_companion_config(config, transport=transport, lockstep=lockstep or None,
                                 vehicle_address=parse_address(vehicle) if vehicle else None,
-                                state_source=state_source, dither=dither, state_dir=state_dir,
+                                state_source=state_source, profile=profile, dither=dither, state_dir=state_dir,
                                 sign_vehicle_link=sign_vehicle_link)
     if signing_key or signing_passphrase_env:  # the command line's key replaces the config's
         cfg = replace(cfg, signing_key_file=signing_key or None, signing_passphrase_env=signing_passphrase_env or None)
@@ -107,10 +108,19 @@ def run_companion(
         if not quiet:
             print(f"companion: t = {t:7.1f} s  {phase}", file=sys.stderr, flush=True)
 
+    from companion.app.profile import resolve
+
+    def say(text: str) -> None:
+        print(f"companion: {text}", file=sys.stderr, flush=True)
+
+    cfg, probed_s = resolve(cfg, vehicle_timeout_s, note=None if quiet else say)  # profile "auto": from the heartbeat
     comp = Companion(cfg, ap, params.full_scale_array, log=log, progress=progress, tlog_path=tlog_path,
                      missions=missions, mission_file=mission_file)
     if not quiet:
-        if comp.gcs is not None:
+        if comp.gcs is not None and comp.gcs.shared:
+            print(f"companion: beside the autopilot: ground stations reach us as {comp.ep.system_id}/"
+                  f"{comp.ep.component_id} through the vehicle's router", file=sys.stderr, flush=True)
+        elif comp.gcs is not None:
             host, port = comp.gcs.ep.address
             peers = ", ".join(f"{h}:{p}" for h, p in comp.cfg.gcs.peers) or "none"
             print(f"companion: ground station link on {host}:{port} (sending to {peers})", file=sys.stderr,
@@ -125,7 +135,9 @@ def run_companion(
         if threading.current_thread() is threading.main_thread() else {}
     wall0 = time.monotonic()
     try:
-        completed = comp.run(start=start, max_wall_s=max_wall_s, vehicle_timeout_s=vehicle_timeout_s)
+        remaining = max(0.05, vehicle_timeout_s - probed_s)  # --vehicle-timeout covers the probe too
+        completed = comp.run(start=start, max_wall_s=max_wall_s, vehicle_timeout_s=remaining,
+                             waited_s=max(0.0, vehicle_timeout_s - remaining))
     finally:
         for s, h in old.items():
             signal.signal(s, h)

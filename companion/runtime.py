@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.app.beside import Beside
 from companion.app.config import CompanionConfig, GcsConfig, load_companion_config  # noqa: F401
 from companion.app.ground import (
     FLYING_MODES,
@@ -126,7 +127,15 @@ class Companion(Requests, ControlLoop):
             raise ConfigError("companion.toml", "mavlink.state_rate_hz",
                               f"T = {self.T} s must be a whole number of samples at {cfg.state_rate_hz} Hz")
         self.tlog = mavlink.TlogWriter(tlog_path) if tlog_path is not None else None
-        self.ep = Endpoint(cfg.bind, [cfg.vehicle_address], cfg.system_id, cfg.component_id, learn_peers=False)
+        if cfg.profile not in ("onboard", "autopilot"):
+            raise ConfigError("companion.toml", "mavlink.profile",
+                              f"{cfg.profile!r}: the process runs as onboard or autopilot "
+                              f"(companion.app.profile.resolve decides auto)")
+        #: Beside an autopilot (docs/ardusub.md): one link to the router, as the vehicle's system id and
+        #: our component; thrust goes out as the autopilot's GCS id (read at connection).
+        self.onboard = cfg.profile == "onboard"
+        ident = (cfg.vehicle_system_id if self.onboard else cfg.system_id, cfg.component_id)
+        self.ep = Endpoint(cfg.bind, [cfg.vehicle_address], *ident, learn_peers=False)
         self.ep.tlog = self.tlog
         # MAVLink 2 signing (docs/reliability.md): the GCS link when a key is configured, the vehicle
         # link too with sign_vehicle_link. The key stays in memory, never in the state dir.
@@ -137,16 +146,28 @@ class Companion(Requests, ControlLoop):
         self._t0 = time.monotonic()
         self.vehicle = (cfg.vehicle_system_id, cfg.vehicle_component_id)
         self.full_scale = full_scale
-        self.output: Output = make_output(cfg.transport, self.ep, self.vehicle, full_scale, cfg.can, cfg.dither)
+        self.thrust_ep = self.ep.alias(255, cfg.component_id) if self.onboard else self.ep
+        self.output: Output = make_output(cfg.transport, self.thrust_ep, self.vehicle, full_scale, cfg.can, cfg.dither)
+        self._released = True  # beside an autopilot: the override channels are the pilot's (nothing sent)
+        self._we_armed = False  # the companion armed the vehicle (it disarms it when the run ends)
         self.counters = Counters()
         self.log = log
         self.progress = progress
         self.events: list[dict[str, Any]] = []
         self._stop = threading.Event()
+        self.gcs: GroundLink | None = None
+        self.beside: Beside | None = None
         self.link = VehicleLink(cfg, self.ep, self.counters, self, self.T, self._stop,
-                                relay=lambda rx: self.gcs.relay(rx) if self.gcs is not None else None,
+                                relay=None if self.onboard else
+                                (lambda rx: self.gcs.relay(rx) if self.gcs is not None else None),
                                 on_restart=self._vehicle_restarted, on_disarmed=self._vehicle_disarmed,
-                                want_origin=cfg.gcs.enabled)
+                                want_origin=cfg.gcs.enabled,
+                                others=(lambda rx: self.gcs.on_message(rx) if self.gcs is not None else None)
+                                if self.onboard else None,
+                                observer=(lambda rx: self.beside.on_vehicle_message(rx) if self.beside else None)
+                                if self.onboard else None,
+                                after_poll=(lambda: self.gcs.service() if self.gcs is not None else None)
+                                if self.onboard else None)
         self.exit_reason: str | None = None  # why a --start run ended without completing
         self._threads: list[threading.Thread] = []
         self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="nmpc")
@@ -158,7 +179,7 @@ class Companion(Requests, ControlLoop):
         self._to_report = None  # (sample, TickOutput) of the tick whose telemetry goes out after its command
         self._last_plan: np.ndarray | None = None
         self._plan_age = 0
-        self.supervisor = Supervisor(SOLVER_SWAP_AFTER, SOLVER_SAFE_AFTER, SAFE_RETRY_TICKS)
+        self.supervisor = Supervisor(SOLVER_SWAP_AFTER, SOLVER_SAFE_AFTER, SAFE_RETRY_TICKS, beside=self.onboard)
         self._events: deque = deque()  # for the supervisor, posted by other threads (see _post)
         self.ready = False  # the vehicle found and its streams requested
         # ----- what the ground station controls ---------------------------------------------------
@@ -190,8 +211,10 @@ class Companion(Requests, ControlLoop):
         self._params_dirty = False
         self._load_params()
         self.table.on_change = self._param_changed
-        self.gcs: GroundLink | None = (GroundLink(self, cfg.gcs, cfg.vehicle_system_id, self.tlog)
-                                       if cfg.gcs.enabled else None)
+        self.gcs = (GroundLink(self, cfg.gcs, cfg.vehicle_system_id, self.tlog, ep=self.ep if self.onboard else None)
+                    if cfg.gcs.enabled else None)
+        if self.onboard:
+            self.beside = Beside(self, self.link, self.thrust_ep, self.vehicle)
         self.telemetry = Telemetry(self.ep, self.gcs, self.tlog, self.link.round_trip, self, self.T)
         self._load_mission()
 
@@ -243,6 +266,10 @@ class Companion(Requests, ControlLoop):
 
     def _vehicle_disarmed(self) -> None:
         """The vehicle's heartbeats say it disarmed itself (an ArduSub failsafe, a pilot)."""
+        if self.beside is not None:
+            said = self.beside.last_texts(time.monotonic() - 8.0)
+            if said:  # why, in ArduSub's words ("Lost manual control", "Disarming motors")
+                self.statustext(("ArduSub said: " + "; ".join(said))[:150], mav.MAV_SEVERITY_WARNING)
         self._post(Disarmed("itself"))
 
     # ----- persistence (app/persistence.py) -------------------------------------------------------------
@@ -316,7 +343,7 @@ class Companion(Requests, ControlLoop):
     # ----- threads ---------------------------------------------------------------------------------
     def start(self) -> None:
         targets = [(self.link.reader, "mavlink-reader"), (self._heartbeat, "heartbeat")]
-        if self.gcs is not None:
+        if self.gcs is not None and not self.gcs.shared:
             targets.append((self._gcs_reader, "gcs-reader"))
         for target, name in targets:
             th = threading.Thread(target=target, name=name, daemon=True)
@@ -328,15 +355,24 @@ class Companion(Requests, ControlLoop):
 
     def _heartbeat(self) -> None:
         while not self._stop.is_set():
-            self.ep.send(self.ep.encoder.heartbeat_encode(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID,
-                                                          0, 0, mav.MAV_STATE_ACTIVE))
+            if self.onboard:  # our one heartbeat on the router: the onboard computer's, with our mode in it
+                base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                status = mav.MAV_STATE_BOOT if not self.ready else (
+                    mav.MAV_STATE_CRITICAL if self.failsafe is not None else
+                    mav.MAV_STATE_ACTIVE if self.mode in FLYING_MODES and self._has_plan else mav.MAV_STATE_STANDBY)
+                hb = self.ep.encoder.heartbeat_encode(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID,
+                                                      base, self.mode, status)
+            else:
+                hb = self.ep.encoder.heartbeat_encode(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID,
+                                                      0, 0, mav.MAV_STATE_ACTIVE)
+            self.ep.send(hb)
             if not self.cfg.lockstep:
                 try:
                     self.ep.send(self.ep.encoder.timesync_encode(0, self.round_trip.request()))
                     self.telemetry.delay_hint(self.ap.settings.input_delay_s)
                 except Exception as exc:  # noqa: BLE001 - the heartbeat never stops
                     self._note(f"timesync: {exc!r}")
-            if self.gcs is not None:
+            if self.gcs is not None and not self.gcs.shared:
                 try:
                     self.gcs.heartbeat()
                     self.send_mission_current()
@@ -361,7 +397,7 @@ class Companion(Requests, ControlLoop):
         self._note(text)
         for msg in mavlink.statustext_chunks(self.ep, text, severity):
             self.ep.send(msg)
-        if self.gcs is not None:
+        if self.gcs is not None and not self.gcs.shared:
             self.gcs.statustext(text, severity)
 
     def statustext_limited(self, text: str, severity: int, period_s: float = 2.0) -> None:
@@ -374,4 +410,18 @@ class Companion(Requests, ControlLoop):
     def _send(self, tau: np.ndarray) -> None:
         lim = self.ap.params.thrust_limit_array
         safe = np.clip(np.where(np.isfinite(tau), tau, 0.0), -lim, lim)  # never an out-of-limit command
+        self._released = False
         self.output.send(safe)
+
+    def _idle(self) -> None:
+        """Nothing to fly: neutral thrust where the companion is the autopilot; beside one, the sticks
+        are the pilot's (the override channels released once, then nothing sent)."""
+        if self.onboard:
+            self._release()
+        else:
+            self._send(np.zeros(4))
+
+    def _release(self) -> None:
+        if not self._released:
+            self._released = True
+            self.output.release()  # neutral, then the channels released (output.release_overrides)

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.app.supervisor import Count, Solved, Supervisor, SwapBackend, Text, solve_usable
+from companion.app.supervisor import Count, Solved, Supervisor, SwapBackend, Text, solve_failure
 from companion.config import load_controller, load_mission, load_vehicle
 from companion.core.autopilot import Autopilot
 from companion.core.mission import Mission
@@ -178,7 +178,8 @@ def simulate(
     summary["plant"] = scen.plant.as_dict()
     summary["faults"] = [fault_text(f) for f in scen.faults]
     summary["observer_bound"] = [round(float(b), 6) for b in bound]
-    if guard.texts:  # what the supervisor said (a backend swapped, safe mode, fallbacks): nothing in a good run
+    if guard.texts or guard.counts:  # what the supervisor said and counted (a backend swapped, safe mode,
+        # fallbacks, failed solves: "restoring" ones too, a few in NN-2's flights): nothing in a clean run
         summary["supervisor"] = {"events": guard.texts, **guard.counts}
     if capped:
         summary["observer_bound_capped_by_model"] = capped
@@ -203,15 +204,16 @@ class SupervisedTicks:
         ap = self.ap
         try:
             out = ap.tick(t, x, budget_s)
-            usable = solve_usable(out.result)
+            failure = solve_failure(out.result)
+            usable = failure is None
         except Exception as exc:  # noqa: BLE001 - a failed solve falls back, as in companion run
             if self._last is None:
                 raise
-            out, usable = None, False
+            out, usable, failure = None, False, "hard"
             self.texts.append(f"tick at t={t:.2f} s failed: {exc!r}; shifted previous plan")
         s = ap.settings
         alternatives = () if usable else tuple(fallback_order(s.formulation, s.qp_backend))
-        for act in self.sup.step(Solved(usable, s.qp_backend, alternatives)):
+        for act in self.sup.step(Solved(usable, s.qp_backend, alternatives, soft=failure == "soft")):
             if isinstance(act, Text):
                 self.texts.append(act.text)
             elif isinstance(act, Count):

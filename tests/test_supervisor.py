@@ -170,3 +170,68 @@ def test_simulate_goes_through_the_same_supervisor(tmp_path, monkeypatch):
     # and a good run says nothing: the same ticks as before
     clean, _ = simulate("nn1", "nominal", mission)
     assert "supervisor" not in clean
+
+
+def _result(status="converged", iterations=2, qp_failures=0, tau=(1.0, 0.0, 0.0, 0.0), violation=0.0):
+    import numpy as np
+
+    from companion.core.nmpc import SolveResult
+
+    return SolveResult(np.array(tau), np.zeros((10, 4)), np.zeros((11, 8)), iterations, status, violation, 0.0,
+                       qp_failures)
+
+
+def test_a_restoring_solve_is_a_failed_solve():
+    """"restoring" (the SQP's plan still leaves the speed box) and statuses nmpc.py does not have are failed
+    solves; the ones that stop at a feasible iterate are not (docs/mavlink.md's status codes)."""
+    import math
+
+    from companion.app.supervisor import solve_failure, solve_usable
+
+    assert not solve_usable(_result("restoring", violation=0.3))
+    assert solve_failure(_result("restoring", violation=0.3)) == "soft"
+    assert solve_failure(_result("no such status")) == "hard"
+    assert solve_failure(_result(qp_failures=2)) == "hard"  # every QP failed
+    assert solve_failure(_result(tau=(math.nan, 0, 0, 0))) == "hard"
+    for ok in ("converged", "trust_region", "max_iterations", "deadline"):
+        assert solve_failure(_result(ok)) is None and solve_usable(_result(ok))
+    assert solve_failure(None) is None and solve_failure(_result(iterations=0)) is None
+
+
+def test_restoring_counts_and_brings_safe_mode_by_its_share_not_its_streak():
+    soft = Solved(False, "daqp", ("quadprog",), soft=True)
+    sup = Supervisor()
+    # The worst healthy flight against the bundled SITL (NN-2, sway failed, a survey): 9 in a row, 16 in all.
+    got = [kinds(sup.step(soft)) for _ in range(9)]
+    assert got == [["Count"]] * 9 and sup.safe_mode is None and not sup.backend_swapped  # counted, no swap
+    assert kinds(sup.step(Solved(True, "daqp"))) == [] and sup.safe_mode is None
+    # Half of the last 40 failed (ArduSub driven at half thrust: 50-64 %): safe mode, once, then recovery.
+    sup = Supervisor()
+    acts = []
+    for k in range(60):
+        acts.append(sup.step(soft if k % 2 == 0 else Solved(True, "daqp")))
+        if sup.safe_mode is not None:
+            break
+    assert sup.safe_mode == "20 of the last 39 solves failed" and k == 38
+    assert Count("safe_mode_events") in acts[-1] and Count("solver_failures") in acts[-1]
+    assert any(isinstance(a, Text) and a.text.startswith("safe mode: 20 of the last 39") for a in acts[-1])
+    assert kinds(sup.step(soft)) == ["Count"]  # still in safe mode: said once
+    assert kinds(sup.step(Solved(True, "daqp"))) == ["Text"] and sup.safe_mode is None and not sup.recent
+    # hard failures keep their streak rules; soft ones in between neither add to nor break the streak
+    sup = Supervisor()
+    hard = Solved(False, "daqp", ("quadprog",))
+    assert [kinds(sup.step(e)) for e in (hard, soft, hard, soft, hard)] == [
+        ["Count"], ["Count"], ["Count"], ["Count"], ["Count", "SwapBackend", "Text"]]
+
+
+def test_a_healthy_flight_with_restoring_solves_stays_out_of_safe_mode():
+    """NN-2 with the sway thruster failed on a survey, in-process (the bundled SITL's plant): its solves
+    that end "restoring" (9 in a row at worst, the plan 1 mm/s at most past the backed-off box) are
+    counted as failed solves, and the flight goes on untouched (no swap, no safe mode)."""
+    from companion.sim import simulate
+
+    summary, log = simulate("nn2", "sway-fault", "survey-ew")
+    assert summary["completed"]
+    restoring = int(sum(1 for r in log.rows if r[-1] == "restoring"))
+    assert restoring > 0
+    assert summary["supervisor"] == {"events": [], "solver_failures": restoring}

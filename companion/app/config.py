@@ -13,6 +13,9 @@ from companion.link.can import CanSettings
 from companion.link.mavlink import Address, parse_address
 from companion.link.output import OUTPUTS
 
+PROFILES = ("auto", "onboard", "autopilot")
+STATE_SOURCES = ("auto", "odometry", "local_position")
+
 
 @dataclass(frozen=True)
 class GcsConfig:
@@ -38,7 +41,11 @@ class CompanionConfig:
     bind: Address = ("127.0.0.1", 0)
     system_id: int = 255
     component_id: int = 191
-    state_source: str = "odometry"
+    #: "autopilot": the companion is the vehicle's autopilot (the bundled SITL; ESCs over CAN);
+    #: "onboard": beside an autopilot (ArduSub) as its onboard computer, vehicle system id, component
+    #: ``component_id``; "auto": chosen from the vehicle's heartbeat (app/profile.py). docs/ardusub.md.
+    profile: str = "autopilot"
+    state_source: str = "auto"  # "odometry", "local_position", or "auto": ODOMETRY, else the other two
     state_rate_hz: float = 8.0
     command_retries: int = 5
     command_timeout_s: float = 1.0
@@ -85,7 +92,8 @@ def load_companion_config(path: str | Path | None = None, **overrides: Any) -> C
     bind = address(ml, "bind")
     sysid = ml.integer("system_id", minimum=1, maximum=255)
     compid = ml.integer("component_id", minimum=1, maximum=255)
-    source = ml.string("state_source", choices=("odometry", "local_position"))
+    profile = ml.string("profile", "auto", choices=PROFILES)
+    source = ml.string("state_source", choices=STATE_SOURCES)
     rate = ml.number("state_rate_hz", positive=True, maximum=100.0)
     retries = ml.integer("command_retries", minimum=0, maximum=50)
     cmd_timeout = ml.number("command_timeout_s", positive=True)
@@ -149,7 +157,7 @@ def load_companion_config(path: str | Path | None = None, **overrides: Any) -> C
     root.done()
     cfg = CompanionConfig(
         vehicle_address=v_addr, vehicle_system_id=v_sys, vehicle_component_id=v_comp, bind=bind, system_id=sysid,
-        component_id=compid, state_source=source, state_rate_hz=rate, command_retries=retries,
+        component_id=compid, profile=profile, state_source=source, state_rate_hz=rate, command_retries=retries,
         command_timeout_s=cmd_timeout, transport=transport, refresh_s=refresh, dither=dither, can=can,
         state_timeout_s=timeout, deadline_fraction=frac, gcs=gcs, state_dir=state_dir, log_dir=log_dir,
         **mission_kw, **signing_kw)

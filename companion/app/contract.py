@@ -83,6 +83,14 @@ class SendMissionCurrent:
 
 
 @dataclass(frozen=True)
+class PilotInput:
+    """Beside an autopilot: a ground station's sticks off neutral (``what``) from ``src``."""
+
+    src: str
+    what: str
+
+
+@dataclass(frozen=True)
 class Reply:
     """The process's answer: a MAV_RESULT and, when refused, why."""
 

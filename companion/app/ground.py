@@ -25,18 +25,20 @@ import concurrent.futures
 import copy
 import math
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
 from dataclasses import astuple, dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from companion.app import handover
 from companion.app.config import GcsConfig
 from companion.app.contract import (
     Arm,
     ChangeMode,
     GroundStationSeen,
     NewMission,
+    PilotInput,
     Process,
     ResetMission,
     SendMissionCurrent,
@@ -115,14 +117,20 @@ class GroundCounters:
 class GroundLink:
     """The GCS endpoint of ``companion`` (which owns the controller state this reads and queues to)."""
 
-    def __init__(self, comp: Process, cfg: GcsConfig, system_id: int, tlog=None) -> None:
+    def __init__(self, comp: Process, cfg: GcsConfig, system_id: int, tlog=None, ep: Endpoint | None = None) -> None:
         self.comp = comp
         self.cfg = cfg
-        sysid = cfg.system_id if cfg.system_id is not None else system_id
-        self.ep = Endpoint(cfg.bind, cfg.peers, sysid, cfg.component_id, learn_peers=True)
-        allowed = frozenset(cfg.allowed_system_ids)
-        self.ep.learn_filter = lambda m: m.get_srcSystem() in allowed  # strangers never become peers
-        self.ep.tlog = tlog
+        #: Beside an autopilot (the onboard profile) the ground stations reach us through the vehicle's
+        #: router: ``ep`` is the vehicle link's endpoint (our identity there: vehicle system id, 191),
+        #: nothing is relayed, and only what is addressed to our component is ours.
+        self.shared = ep is not None
+        if ep is None:
+            sysid = cfg.system_id if cfg.system_id is not None else system_id
+            ep = Endpoint(cfg.bind, cfg.peers, sysid, cfg.component_id, learn_peers=True)
+            allowed = frozenset(cfg.allowed_system_ids)
+            ep.learn_filter = lambda m: m.get_srcSystem() in allowed  # strangers never become peers
+            ep.tlog = tlog
+        self.ep = ep
         self.counters = GroundCounters()
         self.params = ParamServer(comp.table, self.ep, comp.statustext)
         self.missions = MissionServer(self.ep, comp.check_item, comp.check_mission,
@@ -134,19 +142,27 @@ class GroundLink:
         self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="gcs-cmd")
         self._gcs_seen: dict[tuple[int, int], float] = {}
         self._strangers: dict[tuple[int, int], float] = {}  # sender -> when it was last told
+        self._pending: set[tuple[int, int, int]] = set()  # (system, component, command) being answered
+        self._pilot_times: dict[tuple[int, int], deque] = {}  # beside an autopilot: the sticks' arrivals
+        self._pilot_posted = -math.inf
+        self.pilot_last = -math.inf
         # (kind, system, component) -> {message id: count} since the last report
         self._refused: dict[tuple[str, int, int], dict[int, int]] = {}
         self._refused_reported = -math.inf
-        if comp.signing_key is not None:
+        if comp.signing_key is not None and not self.shared:  # shared: the vehicle link's signing
             self.ep.setup_signing(comp.signing_key, link_id=0, allow_unsigned=mavlink.GCS_UNSIGNED_OK.__contains__)
-        self.ep.on_refused = self._on_refused
+        if not self.shared:
+            self.ep.on_refused = self._on_refused
 
     def close(self) -> None:
         self._worker.shutdown(wait=False, cancel_futures=True)
-        self.ep.close()
+        if not self.shared:
+            self.ep.close()
 
     # ----- outgoing ------------------------------------------------------------------------------
     def heartbeat(self) -> None:
+        if self.shared:
+            return  # beside an autopilot: our one heartbeat is the onboard computer's (runtime._heartbeat)
         st = self.comp.snapshot()
         mode = st.mode
         base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -169,7 +185,7 @@ class GroundLink:
         """Re-send one of the vehicle's messages to the ground station (at most relay_rate_hz per type)."""
         msg = rx.msg
         kind = msg.get_type()
-        if kind in NOT_RELAYED or not self.ep.peers:
+        if kind in NOT_RELAYED or not self.ep.peers or self.shared:
             return
         key = (kind, getattr(msg, "id", 0) if kind != "STATUSTEXT" else int(rx.rx_time * 1e6))
         if kind != "STATUSTEXT":
@@ -190,6 +206,22 @@ class GroundLink:
     def send(self, msg) -> None:
         self.ep.send(msg)
 
+    def ours(self, msg) -> bool:
+        """Whether a targeted message is for us: our system and component (or every component, where
+        we are the autopilot; beside one, a broadcast command is the autopilot's to answer)."""
+        if msg.target_system != self.ep.system_id and (self.shared or msg.target_system != 0):
+            return False
+        return msg.target_component == self.ep.component_id or (not self.shared and msg.target_component == 0)
+
+    def service(self) -> None:
+        """The timers of the protocols (mission upload timeouts, refusal reports): after each poll."""
+        try:
+            self.missions.service()
+        except Exception as exc:  # noqa: BLE001
+            self.comp.note(f"mission service: {exc!r}")
+        if self._refused and time.monotonic() - self._refused_reported >= REFUSAL_REPORT_S:
+            self._report_refusals()
+
     def autopilot_version(self, to: Address | None = None) -> None:
         self.ep.send(self.ep.encoder.autopilot_version_encode(
             CAPABILITIES, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0), to)
@@ -202,12 +234,7 @@ class GroundLink:
             except Exception as exc:  # noqa: BLE001 - bad input never stops the reader
                 self.counters.ignored += 1
                 self.comp.note(f"ignored {rx.msg.get_type()} from the ground station: {exc!r}")
-        try:
-            self.missions.service()
-        except Exception as exc:  # noqa: BLE001
-            self.comp.note(f"mission service: {exc!r}")
-        if self._refused and time.monotonic() - self._refused_reported >= REFUSAL_REPORT_S:
-            self._report_refusals()
+        self.service()
 
     # ----- signing -------------------------------------------------------------------------------
     def _on_refused(self, ref: mavlink.Refusal) -> None:
@@ -269,21 +296,34 @@ class GroundLink:
         msg = rx.msg
         self.counters.rx += 1
         src = (msg.get_srcSystem(), msg.get_srcComponent())
+        kind = msg.get_type()
         if src[0] not in self.cfg.allowed_system_ids:
             self.counters.ignored_sender += 1
-            self._tell_stranger(src, rx)
+            # Beside an autopilot the router carries everyone's traffic: a stranger is told only when it
+            # addresses us.
+            if not self.shared or (getattr(msg, "target_component", None) == self.ep.component_id
+                                   and getattr(msg, "target_system", None) == self.ep.system_id):
+                self._tell_stranger(src, rx)
             return
-        kind = msg.get_type()
         if kind == "HEARTBEAT":
             if src not in self._gcs_seen:
                 self._gcs_seen[src] = rx.rx_time
                 self.comp.post(GroundStationSeen(src))
             self._gcs_seen[src] = rx.rx_time
             return
+        if self.shared:
+            if kind in ("MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE"):
+                self.on_pilot(rx)
+                return
+            if kind in MissionServer.HANDLED:
+                self.on_mission_shared(rx)
+                return
+            if kind in ("SET_MODE", "TIMESYNC"):
+                return  # the autopilot's to answer (SET_MODE names no component)
         if self.params.handle(rx) or self.missions.handle(rx):
             return
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
-            if msg.target_system in (0, self.ep.system_id) and msg.target_component in (0, self.ep.component_id):
+            if self.ours(msg):
                 self.on_command(rx)
         elif kind == "SET_MODE":
             if msg.target_system == self.ep.system_id:
@@ -299,19 +339,60 @@ class GroundLink:
                                                                 msg.get_srcSystem(), msg.get_srcComponent()),
                              rx.addr)
         elif kind in ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT"):
-            if msg.target_system == self.ep.system_id and msg.target_component in (0, self.ep.component_id):
+            if msg.target_system == self.ep.system_id and self.ours(msg):
                 self.on_setpoint(rx)
         elif kind == "SETUP_SIGNING":
-            if msg.target_system in (0, self.ep.system_id) and msg.target_component in (0, self.ep.component_id):
+            if self.ours(msg):
                 self.on_setup_signing(rx)
         elif kind == "FILE_TRANSFER_PROTOCOL":
-            if msg.target_system == self.ep.system_id and msg.target_component in (0, self.ep.component_id):
+            if msg.target_system == self.ep.system_id and self.ours(msg):
                 self.ftp_nak(rx)
         elif kind == "TIMESYNC" and msg.tc1 == 0:
             # Answered as ArduPilot does (MAVROS and other ground software sync their clock to ours):
             # tc1 = our clock [ns], the vehicle's, on which our messages are stamped; ts1 echoed.
             self.counters.timesync += 1
             self.ep.send(self.ep.encoder.timesync_encode(self.comp.snapshot().vehicle_clock_ns, msg.ts1), rx.addr)
+
+    def on_pilot(self, rx: Received) -> None:
+        """A ground station's MANUAL_CONTROL or RC_CHANNELS_OVERRIDE to the autopilot, seen on the router
+        (beside an autopilot): sticks off neutral are the pilot taking over (app/handover.py)."""
+        msg = rx.msg
+        target = msg.target if msg.get_type() == "MANUAL_CONTROL" else msg.target_system
+        if target != self.ep.system_id or msg.get_srcComponent() == self.ep.component_id:
+            return  # another vehicle's, or our own thrust (sent as the autopilot's GCS id, our component)
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        now = rx.rx_time
+        times = self._pilot_times.setdefault(src, deque(maxlen=handover.STREAM_COUNT))
+        times.append(now)
+        self.pilot_last = now
+        moved = handover.pilot_moved(msg)
+        if moved is None and len(times) == handover.STREAM_COUNT and now - times[0] <= handover.STREAM_WINDOW_S:
+            moved = handover.STREAMING  # a joystick: ArduSub mixes its neutral sticks with our thrust
+        if moved is not None and now - self._pilot_posted >= 0.2:
+            self._pilot_posted = now
+            self.comp.post(PilotInput(f"{src[0]}/{src[1]}", moved))
+
+    def pilot_streaming(self) -> bool:
+        """Whether a ground station's sticks (MANUAL_CONTROL) came within the last stream window."""
+        return time.monotonic() - self.pilot_last <= handover.STREAM_WINDOW_S
+
+    def on_mission_shared(self, rx: Received) -> None:
+        """Beside an autopilot the mission is the autopilot's: the ground station uploads it there as
+        always and the companion downloads it (app/requests.py); what it holds can be read back from
+        component 191, and an upload addressed to it is refused, saying where missions go."""
+        msg = rx.msg
+        if getattr(msg, "target_system", None) != self.ep.system_id or \
+                getattr(msg, "target_component", None) != self.ep.component_id:
+            return
+        kind = msg.get_type()
+        if kind in ("MISSION_COUNT", "MISSION_CLEAR_ALL", "MISSION_ITEM_INT", "MISSION_ITEM"):
+            self.ep.send(self.ep.encoder.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
+                                                            mav.MAV_MISSION_DENIED, getattr(msg, "mission_type", 0)),
+                         rx.addr)
+            self.comp.statustext_limited(f"missions go to the autopilot ({self.ep.system_id}/1): the companion "
+                                         f"flies the autopilot's mission", mav.MAV_SEVERITY_WARNING)
+            return
+        self.missions.handle(rx)
 
     def _tell_stranger(self, src: tuple[int, int], rx: Received) -> None:
         """A sender not in allowed_system_ids is told why nothing it sends is answered: one STATUSTEXT
@@ -379,16 +460,32 @@ class GroundLink:
                     result = mav.MAV_RESULT_FAILED
                 self._ack(rx, result)
             self._worker.submit(run)
-        elif parsed.kind == "mode":
-            result, why = astuple(comp.post(ChangeMode(parsed.value)))
-            if why:
-                comp.statustext(why, mav.MAV_SEVERITY_WARNING)
-            self._ack(rx, result)
-        elif parsed.kind == "mission_start":
-            result, why = astuple(comp.post(StartMission(parsed.value)))
-            if why:
-                comp.statustext(why, mav.MAV_SEVERITY_WARNING)
-            self._ack(rx, result)
+        elif parsed.kind in ("mode", "mission_start"):
+            request = ChangeMode(parsed.value) if parsed.kind == "mode" else StartMission(parsed.value)
+
+            def answer() -> None:
+                try:
+                    result, why = astuple(comp.post(request))
+                except Exception as exc:  # noqa: BLE001 - answered, never lost in the worker
+                    comp.note(f"{parsed.kind}: {exc!r}")
+                    result, why = mav.MAV_RESULT_FAILED, ""
+                if why:
+                    comp.statustext(why, mav.MAV_SEVERITY_WARNING)
+                self._ack(rx, result)
+            if self.shared:  # beside an autopilot, engaging may fetch its mission: never on the reader
+                key = (msg.get_srcSystem(), msg.get_srcComponent(), cmd)
+                if key in self._pending:
+                    return  # a ground station's resend while the first is being answered: one answer
+                self._pending.add(key)
+
+                def queued() -> None:
+                    try:
+                        answer()
+                    finally:
+                        self._pending.discard(key)
+                self._worker.submit(queued)
+            else:
+                answer()
         elif parsed.kind == "set_current":
             seq = self.missions.current if parsed.value == -1 else parsed.value
             why = self.missions.set_current(seq)

@@ -20,21 +20,25 @@ from companion.app.config import CompanionConfig, GcsConfig, load_companion_conf
 from companion.app.ground import (
     FLYING_MODES,
     MODE_AUTO,
+    MODE_MANUAL,
 )
+from companion.app.handover import ARDUSUB_MANUAL, mode_name
 from companion.app.supervisor import (
     FALLBACK,
     IDLE,
     NEUTRAL,
+    AutopilotLeft,
     Count,
     EndRun,
     NoState,
+    Release,
     ResumeNeutral,
     SetMode,
     Solved,
     StateBack,
     SwapBackend,
     Text,
-    solve_usable,
+    solve_failure,
 )
 from companion.app.vehicle import StateSample
 from companion.link.mavlink import mav
@@ -44,28 +48,44 @@ from companion.solvers.registry import fallback_order
 class ControlLoop:
     """The loop side of :class:`companion.runtime.Companion` (a mixin: the state is the Companion's)."""
 
-    def run(self, start: bool = True, vehicle_timeout_s: float = 10.0, max_wall_s: float | None = None) -> bool:
+    def run(self, start: bool = True, vehicle_timeout_s: float = 10.0, max_wall_s: float | None = None,
+            waited_s: float = 0.0) -> bool:
         """Connect and fly; returns whether the mission completed.
 
         ``start``: arm, set MANUAL on the vehicle and fly the autopilot's mission now, ending when it
         ends (``companion run --start``). Otherwise wait in MANUAL for the ground station.
+        ``waited_s``: how long the vehicle was already waited for (the profile's probe), said with
+        ``vehicle_timeout_s`` when none came.
         """
         self.start()
         try:
             if not self.wait_for_vehicle(vehicle_timeout_s):
                 host, port = self.cfg.vehicle_address
-                self.exit_reason = (f"no message from the vehicle at {host}:{port} within {vehicle_timeout_s:g} s "
+                self.exit_reason = (f"no message from the vehicle at {host}:{port} within "
+                                    f"{vehicle_timeout_s + waited_s:g} s "
                                     f"(is it running? is --vehicle right?)")
                 self._note(self.exit_reason)
                 return False
             self.link.request_streams()
+            if self.beside is not None:
+                self.beside.connect()  # ArduSub's rules, the id our thrust goes out with, its mission
             self.ready = True
             if not start:
                 self._resume()
             if start:
+                why = self.arm_refusal()  # (it waits for the first sample: the streams were just asked for)
+                if why is not None:
+                    self.exit_reason = f"not arming: {why}"
+                    self.statustext(self.exit_reason, mav.MAV_SEVERITY_CRITICAL)
+                    return False
+                why = self.beside.thrust_refusal() if self.beside is not None else None
+                if why is not None:
+                    self.exit_reason = why
+                    return False
                 if not self.link.arm_and_manual():
                     self.exit_reason = "the vehicle did not arm (or take MANUAL)"
                     return False
+                self._we_armed = True
                 self.exit_on_complete = True
                 self.supervisor.start_run = True
                 self.mode = self.requested_mode = MODE_AUTO  # before the loop: no other writer yet
@@ -99,6 +119,10 @@ class ControlLoop:
                 self._note("wall-clock limit reached")
                 break
             self._drain_events()
+            if self.beside is not None and self.mode in FLYING_MODES and self.link.vehicle_mode is not None \
+                    and self.link.vehicle_mode != ARDUSUB_MANUAL:
+                self._do(self.supervisor.step(AutopilotLeft(
+                    f"ArduSub left MANUAL for {mode_name(self.link.vehicle_mode)}")))
             if self.exit_reason is not None:  # a --start mission that can no longer complete
                 self.statustext(f"ending: {self.exit_reason}", mav.MAV_SEVERITY_CRITICAL)
                 break
@@ -116,10 +140,13 @@ class ControlLoop:
                 if self.failsafe is not None:
                     command = np.zeros(4)
                     if bad is not None or now - last_sent >= self.cfg.refresh_s:
-                        self._send(command)  # a bad sample is answered too (lockstep waits for it)
+                        self._idle()  # a bad sample is answered too (lockstep waits for it)
                         last_sent = now
                 elif not self.cfg.lockstep and now - last_sent >= self.cfg.refresh_s:
-                    self._send(command)  # keep the override alive between samples
+                    if self.onboard and not self._active():
+                        self._release()
+                    else:
+                        self._send(command)  # keep the override alive between samples
                     last_sent = now
                 continue
             last_good = now
@@ -158,7 +185,7 @@ class ControlLoop:
                             self._stop.wait(min(ahead, 1.0))
                     last_tick_t = sample.t
                     next_tick = t_start + (math.floor((sample.t - t_start) / T + 1e-6) + 1) * T
-                    self._send(command)
+                    self._idle()
                     last_sent = time.monotonic()
                     continue
                 idle_pace = None
@@ -203,7 +230,10 @@ class ControlLoop:
                 next_tick = t_start + (math.floor((sample.t - t_start) / T + 1e-6) + 1) * T
             else:
                 self.counters.refreshes += 1
-            self._send(command)
+            if self.onboard and not self._active():
+                self._release()  # yielded since the tick (the pilot, ArduSub's mode): nothing more
+            else:
+                self._send(command)
             last_sent = time.monotonic()
             self._report_tick(last_sent)
 
@@ -215,11 +245,12 @@ class ControlLoop:
         phase = out.phase if self._in_mission else -1  # -1: not in a mission phase (a hold)
         self.telemetry.tick(sample, out, self.mode, phase, item, self.output.applied(out.tau), solve_ms)
 
-    def _solver_health(self, ok: bool) -> None:
-        """A tick's solve, usable or not, to the supervisor (backend swap, safe mode, recovery)."""
+    def _solver_health(self, ok: bool, soft: bool = False) -> None:
+        """A tick's solve, usable or not, to the supervisor (backend swap, safe mode, recovery); ``soft``:
+        a failed solve whose QPs solved ("restoring", app/supervisor.solve_failure)."""
         s = self.ap.settings
         alternatives = () if ok else tuple(fallback_order(s.formulation, s.qp_backend))  # not every tick
-        self._do(self.supervisor.step(Solved(ok, s.qp_backend, alternatives)))
+        self._do(self.supervisor.step(Solved(ok, s.qp_backend, alternatives, soft=soft)))
 
     def _do(self, actions) -> None:
         """Carry out the supervisor's actions (the control loop's thread)."""
@@ -237,6 +268,21 @@ class ControlLoop:
                     self._set_mode(int(act.mode), None)
             elif isinstance(act, EndRun):
                 self.exit_reason = act.reason
+            elif isinstance(act, Release):
+                self._yield(act.reason, act.always)
+
+    def _yield(self, reason: str, always: bool = False) -> None:
+        """Beside an autopilot: give the sticks back now (the loop's thread, the one writer of the mode):
+        the override channels released, MANUAL, and a STATUSTEXT when the companion was flying."""
+        flying = self.mode in FLYING_MODES and self._has_plan
+        self._release()
+        if self.mode != MODE_MANUAL or self.requested_mode != MODE_MANUAL:
+            self.requested_mode = MODE_MANUAL
+            self._enter_mode(MODE_MANUAL, None, None)
+        if flying:
+            self.statustext(f"released control to the pilot: {reason}", mav.MAV_SEVERITY_WARNING)
+        elif always:
+            self.statustext(f"{reason}: the pilot has control", mav.MAV_SEVERITY_CRITICAL)
 
     def _post(self, event) -> None:
         """An event for the supervisor from another thread: taken by the control loop's next turn."""
@@ -306,7 +352,8 @@ class ControlLoop:
             return tau, None
         res = out.result
         if res is not None:
-            self._solver_health(solve_usable(res))
+            failure = solve_failure(res)
+            self._solver_health(failure is None, soft=failure == "soft")
             if self.safe_mode is not None:
                 return np.zeros(4), out  # still failing: neutral
             self._last_plan, self._plan_age = res.plan, 0
@@ -327,10 +374,16 @@ class ControlLoop:
             self.progress(sample.t, out.phase_name)
 
     def _shutdown(self) -> None:
+        """However the run ends: neutral (beside an autopilot: the sticks released), and the vehicle
+        disarmed if the companion armed it (where it is the autopilot: also at the end of a mission or
+        on a stop)."""
         try:
-            self._send(np.zeros(4))
-            if self.vehicle_seen is not None and (self.finished or self._stop.is_set()):
-                self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, retries=1)
+            self._idle()
+            ours = self._we_armed or (not self.onboard and (self.finished or self._stop.is_set()))
+            if self.vehicle_seen is not None and ours:
+                res = self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, retries=2)
+                self._note("disarmed the vehicle" if res == mav.MAV_RESULT_ACCEPTED else
+                           f"disarming at the end: {'no answer' if res is None else f'result {res}'}")
         finally:
             self._stop.set()
             for th in self._threads:

@@ -23,6 +23,7 @@ from companion.app.contract import (
     ChangeMode,
     GroundStationSeen,
     NewMission,
+    PilotInput,
     Reply,
     ResetMission,
     SendMissionCurrent,
@@ -41,8 +42,10 @@ from companion.app.ground import (
 )
 from companion.app.supervisor import (
     Disarmed,
+    Stopped,
     Supervisor,
 )
+from companion.app.supervisor import PilotInput as SupervisorPilotInput
 from companion.app.vehicle import StateSample
 from companion.core.mission import Mission
 from companion.core.plan import MissionItem, PlanError, check_item, compile_items
@@ -91,6 +94,9 @@ class Requests:
         if isinstance(request, SendMissionCurrent):
             self.send_mission_current()
             return Reply()
+        if isinstance(request, PilotInput):
+            self._post(SupervisorPilotInput(request.src, request.what))
+            return Reply()
         raise TypeError(f"not a request: {request!r}")
 
     def _queue(self, fn) -> None:
@@ -135,8 +141,27 @@ class Requests:
         except ValueError:
             return self.tunables
 
+    def _engage_refusal(self, mode: int) -> str | None:
+        """Beside an autopilot: why a flying mode may not be entered now (ArduSub armed in MANUAL, its
+        rules letting our thrust through); the autopilot's mission fetched again for AUTO if it changed.
+        Called from the ground link's command worker, never its reader (the download waits for it)."""
+        beside = self.beside
+        if beside is None or mode == MODE_MANUAL:
+            return None
+        why = beside.engage_refusal()
+        # ArduSub sends no mission id (MISSION_CURRENT's is 0): the mission is read again at each engage
+        if why is None and mode == MODE_AUTO and self._tunables_asked().mission_file == 0:
+            fetch_why = beside.fetch_mission()
+            if fetch_why is not None:
+                why = f"the autopilot's mission could not be read: {fetch_why}"
+        return why
+
     def request_mode(self, mode: int) -> tuple[int, str]:
         """A ground station's mode (its thread): checked by the supervisor's rules, applied by the loop."""
+        if mode in MODE_NAMES:
+            why = self._engage_refusal(mode)
+            if why is not None:
+                return mav.MAV_RESULT_DENIED, f"{MODE_NAMES[mode]} refused: {why}"
         mission, auto_why, offset = None, None, 0
         if mode == MODE_AUTO:
             first = self.gcs.missions.current if self.gcs is not None and self.gcs.missions.current >= 1 else 1
@@ -144,6 +169,8 @@ class Requests:
             auto_why = why if mission is None else None
         result, why = Supervisor.mode_request(mode, MODE_NAMES, auto_why)
         if result == mav.MAV_RESULT_ACCEPTED:
+            if self.beside is not None and mode == MODE_MANUAL:
+                self._post(Stopped("the ground station"))  # released on the loop's next turn, not its next tick
             self._set_mode(mode, mission, offset)
         return result, why
 
@@ -155,6 +182,9 @@ class Requests:
         self.statustext(f"mode {MODE_NAMES[mode]}", mav.MAV_SEVERITY_INFO)
 
     def request_mission_start(self, first: int) -> tuple[int, str]:
+        why = self._engage_refusal(MODE_AUTO)
+        if why is not None:
+            return mav.MAV_RESULT_DENIED, f"MISSION_START refused: {why}"
         mission, why, offset = self._auto_mission(first)
         result, text = Supervisor.mission_start(self.vehicle_armed, why if mission is None else None)
         if result == mav.MAV_RESULT_ACCEPTED:
@@ -177,8 +207,13 @@ class Requests:
         if arm:
             if self.vehicle_seen is None:
                 return mav.MAV_RESULT_TEMPORARILY_REJECTED
+            why = self.arm_refusal()
+            if why is not None:  # never arm a vehicle we have no state from (force or not)
+                self.statustext_limited(f"not arming: {why}", mav.MAV_SEVERITY_ERROR)
+                return mav.MAV_RESULT_DENIED
             ok = self.link.arm_and_manual(force=force)
             if ok:
+                self._we_armed = True
                 self._queue(lambda sample: self.ap.resume(neutral=True))  # disarmed: nothing acted
             return mav.MAV_RESULT_ACCEPTED if ok else mav.MAV_RESULT_FAILED
         res = self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, commands.FORCE_DISARM if force else 0)
@@ -188,6 +223,17 @@ class Requests:
             self._queue(self._disarmed_plan)
             self._save_flight(flying=False)  # disarmed by the operator: nothing to resume after a restart
         return mav.MAV_RESULT_FAILED if res is None else res
+
+    def arm_refusal(self) -> str | None:
+        """Why the vehicle must not be armed now: no valid state from it within state_timeout_s (in
+        lockstep at least 10 s, as the control loop's failsafe reads it); None when it may be. Within
+        FIRST_STATE_WAIT_S of the streams' request it waits for the first sample (not the reader's
+        thread, nor the control loop's once it flies: the start and the ground link's command worker)."""
+        timeout = self.tunables.state_timeout_s
+        max_age = max(10.0, timeout) if self.cfg.lockstep else timeout
+        if self.link.state_missing(max_age) is not None:
+            self.link.wait_for_state(self.link.first_state_wait_left())
+        return self.link.state_missing(max_age)
 
     def _disarmed_plan(self, sample: StateSample) -> None:
         """Disarmed by the operator (applied by the loop): in MANUAL there is no plan left to fly."""
@@ -216,11 +262,12 @@ class Requests:
         names = list(self.config_missions)
         if names:
             listing = ", ".join(f"{i + 1} {n}" for i, n in enumerate(names))
-            self.statustext(f"MIS_FILE: 0 uploaded, {listing}", mav.MAV_SEVERITY_INFO)
+            uploaded = "the autopilot's" if self.beside is not None else "uploaded"
+            self.statustext(f"MIS_FILE: 0 {uploaded}, {listing}", mav.MAV_SEVERITY_INFO)
 
     def send_mission_current(self) -> None:
-        if self.gcs is None:
-            return
+        if self.gcs is None or self.gcs.shared:
+            return  # beside an autopilot MISSION_CURRENT is the autopilot's; ours is said in STATUSTEXT
         ms = self.gcs.missions
         auto = self.mode == MODE_AUTO
         if self.tunables.mission_file == 0 and not ms.items:
@@ -241,8 +288,10 @@ class Requests:
                 self._note(f"controller settings changed at t={sample.t:.2f} s")
             if new.transport != self.tunables.transport:
                 try:
-                    out = make_output(new.transport, self.ep, self.vehicle, self.full_scale, self.cfg.can,
+                    out = make_output(new.transport, self.thrust_ep, self.vehicle, self.full_scale, self.cfg.can,
                                       self.cfg.dither)
+                    if self.beside is not None:
+                        self.beside.adapt(out)  # ArduSub's joystick gain for MANUAL_CONTROL
                 except Exception as exc:  # noqa: BLE001 - e.g. no CAN interface: keep the old output
                     self.statustext(f"OUT_TRANSPORT {new.transport} failed: {exc}"[:50], mav.MAV_SEVERITY_ERROR)
                     new = replace(new, transport=self.tunables.transport)
@@ -259,8 +308,8 @@ class Requests:
     def _enter_mode(self, mode: int, mission: Mission | None, sample: StateSample, offset: int = 0,
                     current: int | None = None) -> None:
         """Enter ``mode`` (the control loop, at a tick boundary): the mode in force, what the autopilot
-        flies, the mission's current item, together."""
-        x = sample.x
+        flies, the mission's current item, together. ``sample`` may be None for MANUAL."""
+        x = sample.x if sample is not None else None
         self.mode = mode
         self._item_offset = offset
         if current is not None and self.gcs is not None:
@@ -334,14 +383,15 @@ class Requests:
         for ev in out.events:
             if ev.kind == "reached":
                 if ev.item is not None and self._flying_items and gcs is not None:
-                    gcs.missions.item_reached(ev.item)
+                    if not gcs.shared:  # beside an autopilot MISSION_ITEM_REACHED is the autopilot's
+                        gcs.missions.item_reached(ev.item)
                     self.statustext(f"reached item {ev.item} at t={ev.t:.1f}s", mav.MAV_SEVERITY_INFO)
                 continue
             if not self._in_mission:
                 continue  # our own holds (POSHOLD, GUIDED, after a mission) have no phases to report
             self.statustext(*phase_event_text(ev.index, ev.name, ev.kind, ev.t, ev.reason))
             if ev.kind == "completed" and ev.index >= 0 and not self._flying_items and gcs is not None \
-                    and self.mode == MODE_AUTO:
+                    and not gcs.shared and self.mode == MODE_AUTO:
                 gcs.missions.item_reached(ev.index + 1 + self._item_offset)  # config mission: phases = items
         if gcs is not None and self.mode == MODE_AUTO:
             item = self.ap.runner.current_item if self._flying_items else \

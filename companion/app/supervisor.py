@@ -11,7 +11,9 @@ here; *how* to fly is the autopilot's.
 - **Solver health** (:class:`Solved`): after ``swap_after`` ticks in a row without a usable solve the
   QP backend is swapped once, to the first installed one the registry offers for the formulation;
   after ``safe_after`` the vehicle goes to safe mode (neutral), where a solve is tried every
-  ``safe_retry`` ticks and the first good one ends it.
+  ``safe_retry`` ticks and the first good one ends it. A "restoring" solve (:func:`solve_failure`,
+  soft: its QPs solved, the plan still leaves the speed box) is a failed solve too, counted, and it
+  brings safe mode when at least ``soft_share`` of the last ``soft_window`` solves failed.
 - **The tick** (:meth:`Supervisor.plan_tick`): idle (not armed, no plan), fallback (the last solve
   still running: the shifted previous plan goes out on time), neutral (safe mode between retries), or
   solve.
@@ -23,7 +25,8 @@ here; *how* to fly is the autopilot's.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -48,14 +51,19 @@ class StateBack:
 
 @dataclass(frozen=True)
 class Solved:
-    """A tick's solve: ``usable`` (finite, not every QP failed), or not (raised, overran, garbage).
+    """A tick's solve: ``usable`` (finite, not every QP failed, converged or stopped at a feasible
+    iterate), or not (raised, overran, garbage, "restoring": :func:`solve_failure`).
 
-    ``backend`` is the one in force; ``alternatives`` the installed ones the registry would swap to,
-    in order (companion.solvers.registry.fallback_order; only read when ``usable`` is False)."""
+    ``soft``: a failure whose QPs solved, the SQP's plan still outside the speed box ("restoring"):
+    no backend would do better, so it counts towards safe mode by its share of the recent solves, not
+    towards the swap. ``backend`` is the one in force; ``alternatives`` the installed ones the
+    registry would swap to, in order (companion.solvers.registry.fallback_order; only read when
+    ``usable`` is False)."""
 
     usable: bool
     backend: str = ""
     alternatives: tuple[str, ...] = ()
+    soft: bool = False
 
 
 @dataclass(frozen=True)
@@ -73,7 +81,29 @@ class Restarted:
     new_t: float
 
 
-Event = NoState | StateBack | Solved | Disarmed | Restarted
+@dataclass(frozen=True)
+class PilotInput:
+    """Beside an autopilot: a ground station's sticks off neutral (``what``), seen on the router."""
+
+    src: str
+    what: str
+
+
+@dataclass(frozen=True)
+class AutopilotLeft:
+    """Beside an autopilot: it no longer takes our thrust as meant (its mode changed; ``why``)."""
+
+    why: str
+
+
+@dataclass(frozen=True)
+class Stopped:
+    """Beside an autopilot: a ground station asked the companion to let go (MANUAL to its component)."""
+
+    by: str
+
+
+Event = NoState | StateBack | Solved | Disarmed | Restarted | PilotInput | AutopilotLeft | Stopped
 
 
 # ----- actions --------------------------------------------------------------------------------------------
@@ -114,14 +144,40 @@ class EndRun:
     reason: str
 
 
-Action = Text | Count | ResumeNeutral | SwapBackend | SetMode | EndRun
+@dataclass(frozen=True)
+class Release:
+    """Beside an autopilot: give the sticks back (release the override channels, MANUAL, nothing sent
+    until engaged again); ``reason`` is said when the companion was flying."""
+
+    reason: str
+    always: bool = False  # said even when the companion was not flying (its own failsafe)
+
+
+Action = Text | Count | ResumeNeutral | SwapBackend | SetMode | EndRun | Release
+
+#: SolveResult.status (companion/core/nmpc.py) of a plan that may be flown: converged, or stopped early at
+#: a feasible iterate (docs/mavlink.md's status codes 0-2). "restoring" (the plan still leaves the speed
+#: box) and any other status are failed solves.
+FLYABLE_STATUSES = frozenset({"converged", "trust_region", "max_iterations", "deadline"})
+
+
+def solve_failure(result) -> str | None:
+    """Whether a tick's SolveResult is a failed solve: None when it is not (a result of None, a tick with
+    nothing to solve, is not); "hard" when there is no plan to fly (the thrust not finite, every QP
+    failed, a status nmpc.py does not have); "soft" when the QPs solved and the plan still leaves the
+    speed box (status "restoring")."""
+    if result is None:
+        return None
+    if not np.all(np.isfinite(result.tau)) or 0 < result.iterations <= result.qp_failures:
+        return "hard"
+    if result.status == "restoring":
+        return "soft"
+    return None if result.status in FLYABLE_STATUSES else "hard"
+
 
 def solve_usable(result) -> bool:
-    """Whether a tick's SolveResult can be flown: no SQP iteration was needed, or not every QP failed
-    and the thrust is finite (a result of None, a tick with nothing to solve, is usable)."""
-    if result is None:
-        return True
-    return bool(result.iterations == 0 or result.qp_failures < result.iterations and np.all(np.isfinite(result.tau)))
+    """Whether a tick's SolveResult can be flown (:func:`solve_failure` finds no failure)."""
+    return solve_failure(result) is None
 
 
 # What plan_tick decides.
@@ -137,11 +193,21 @@ class Supervisor:
     safe_after: int = 6
     safe_retry: int = 5
     start_run: bool = False  # ``companion run --start``: a mission that cannot complete ends the run
+    #: Beside an autopilot (the onboard profile): the pilot's to take over, so every failsafe, safe
+    #: mode, pilot input and change of the autopilot's mode or armed state releases (:class:`Release`)
+    #: instead of holding neutral, and control comes back only when engaged again.
+    beside: bool = False
     failsafe: str | None = None
     safe_mode: str | None = None
     bad_ticks: int = 0
     backend_swapped: bool = False
     ended: str | None = None
+    #: Safe mode also when at least ``soft_share`` of the last ``soft_window`` solves failed, whatever the
+    #: failure (a "restoring" one too). In the bundled SITL's runs a healthy NN-2 flight has up to 9 of
+    #: 40 (docs/reliability.md, "Solver faults").
+    soft_window: int = 40
+    soft_share: float = 0.5
+    recent: deque = field(default_factory=deque)  # True for each failed solve of the last soft_window
 
     def step(self, event: Event) -> list[Action]:
         """Take one event; the actions to carry out, in order."""
@@ -149,17 +215,31 @@ class Supervisor:
             if self.failsafe is not None:
                 return []
             self.failsafe = event.reason
+            if self.beside:
+                return [Count("failsafe_events"), Release(f"failsafe: {event.reason}", always=True)]
             return [Count("failsafe_events"),
                     Text(f"failsafe: {event.reason}: neutral thrust", MavSeverity.CRITICAL)]
         if isinstance(event, StateBack):
             if self.failsafe is None:
                 return []
             reason, self.failsafe = self.failsafe, None
+            if self.beside:
+                return [Text(f"failsafe cleared ({reason}): the pilot has control; engage to fly again",
+                             MavSeverity.NOTICE), ResumeNeutral()]
             return [Text(f"failsafe cleared ({reason}): control resumed", MavSeverity.NOTICE), ResumeNeutral()]
+        if isinstance(event, PilotInput):
+            return [Release(f"pilot input from {event.src} ({event.what})")] if self.beside else []
+        if isinstance(event, Stopped):
+            return [Release(f"MANUAL asked by {event.by}")] if self.beside else []
+        if isinstance(event, AutopilotLeft):
+            return [Release(event.why)] + self._end(event.why) if self.beside else []
         if isinstance(event, Solved):
             return self._solved(event)
         if isinstance(event, Disarmed):
-            return self._end(f"disarmed by {event.by}: the mission cannot complete"
+            why = "disarmed by the ground station" if event.by == "the ground station" else \
+                f"the vehicle disarmed {event.by}"
+            released: list[Action] = [Release(why)] if self.beside else []
+            return released + self._end(f"disarmed by {event.by}: the mission cannot complete"
                              if event.by == "the ground station" else
                              f"the vehicle disarmed {event.by}: the mission cannot complete")
         if isinstance(event, Restarted):
@@ -176,26 +256,45 @@ class Supervisor:
         return [EndRun(reason)]
 
     def _solved(self, ev: Solved) -> list[Action]:
+        self.recent.append(not ev.usable)
+        while len(self.recent) > self.soft_window:
+            self.recent.popleft()
         if ev.usable:
             actions: list[Action] = []
             if self.safe_mode is not None:
                 actions.append(Text(f"solver recovered ({ev.backend}): control resumed", MavSeverity.NOTICE))
+                self.recent.clear()
             self.safe_mode = None
             self.bad_ticks = 0
             return actions
-        self.bad_ticks += 1
         actions = [Count("solver_failures")]
+        failed = sum(self.recent)
+        if ev.soft:  # restoring: its QPs solved; only the share of failed solves counts
+            if failed < self.soft_share * self.soft_window or self.safe_mode is not None:
+                return actions
+            self.safe_mode = f"{failed} of the last {len(self.recent)} solves failed"
+            return actions + self._safe_mode_actions()
+        self.bad_ticks += 1
         if self.bad_ticks == self.swap_after and not self.backend_swapped:
             others = [b for b in ev.alternatives if b != ev.backend]
             if others:
                 self.backend_swapped = True
                 actions += [SwapBackend(others[0]),
                             Text(f"QP backend {ev.backend} failing: switched to {others[0]}", MavSeverity.ERROR)]
-        if self.bad_ticks >= self.safe_after and self.safe_mode is None:
-            self.safe_mode = f"{self.bad_ticks} ticks without a usable solve"
-            actions += [Count("safe_mode_events"),
-                        Text(f"safe mode: {self.safe_mode}: neutral thrust", MavSeverity.CRITICAL)]
+        if self.safe_mode is None and (self.bad_ticks >= self.safe_after or
+                                       failed >= self.soft_share * self.soft_window):
+            self.safe_mode = f"{self.bad_ticks} ticks without a usable solve" if self.bad_ticks >= self.safe_after \
+                else f"{failed} of the last {len(self.recent)} solves failed"
+            actions += self._safe_mode_actions()
         return actions
+
+    def _safe_mode_actions(self) -> list[Action]:
+        if self.beside:  # released: an event, not a state (engaging again starts afresh)
+            actions: list[Action] = [Count("safe_mode_events"), Release(f"safe mode: {self.safe_mode}")]
+            self.safe_mode, self.bad_ticks = None, 0
+            self.recent.clear()
+            return actions
+        return [Count("safe_mode_events"), Text(f"safe mode: {self.safe_mode}: neutral thrust", MavSeverity.CRITICAL)]
 
     def plan_tick(self, active: bool, solve_running: bool, ticks: int) -> str:
         """What this tick does: IDLE, FALLBACK (the last solve still runs), NEUTRAL (safe mode, except

@@ -60,7 +60,7 @@ class Telemetry:
         for name, value in values.items():
             msg = self.ep.encoder.named_value_float_encode(t_ms, name, float(value))
             self.ep.send(msg)
-            if gcs is not None:
+            if gcs is not None and not gcs.shared:  # shared: the router's one link already has it
                 gcs.send(msg)
         if gcs is not None and np.all(np.isfinite(out.reference)):
             gcs.send(position_target_message(gcs.ep, t_ms, out.reference))

@@ -7,14 +7,18 @@ It owns what comes from the vehicle and what the companion asks of it:
   clock running backwards) and the observed clock rate (a SITL may run faster than real time);
 - **the vehicle's clock and restarts**, believed on evidence (:meth:`VehicleLink._watch_clock`);
 - **the armed state**, believed from heartbeats when it persists, and on the ACK of our own commands;
-- **commands with retries** (:meth:`VehicleLink.command`), the streams the controller needs, ESC
-  failure flags, the local frame's geodetic origin, TIMESYNC answers.
+- **commands with retries** (:meth:`VehicleLink.command`), the streams the controller needs (with
+  ``state_source = "auto"``: ODOMETRY, else LOCAL_POSITION_NED + ATTITUDE), ESC failure flags, the
+  local frame's geodetic origin, TIMESYNC answers, the vehicle's parameters by name
+  (:meth:`VehicleLink.read_params`), and why there is no state (:meth:`VehicleLink.state_missing`:
+  nothing is armed without it).
 
 Threads: :meth:`VehicleLink.reader` is the reader thread's body (the only caller of
 :meth:`on_message`). The control loop calls :meth:`take` and :meth:`wait`; :meth:`command` may be
-called from any thread but the reader's (it waits for the reader to see the ACK). The sample hand-off
-and the ESC flags are under ``_lock``; the scalar attributes (``vehicle_armed``, ``origin``...) are
-written by the reader alone (and by :meth:`set_armed` on an ACK) and read as they are.
+called from any thread but the reader's (it waits for the reader to see the ACK), and so may
+:meth:`read_params` (the PARAM_VALUEs). The sample hand-off, the ESC flags and the parameters read
+are under ``_lock``; the scalar attributes (``vehicle_armed``, ``origin``...) are written by the
+reader alone (and by :meth:`set_armed` on an ACK) and read as they are.
 """
 
 from __future__ import annotations
@@ -52,6 +56,15 @@ RESTART_HEARTBEAT_LEAD_S = 2.0
 #: at least this long [s] (its heartbeat is 1 Hz).
 ARMED_PERSIST = 2
 ARMED_PERSIST_S = 0.8
+#: The messages state comes in (StateAssembler).
+STATE_MESSAGES = ("ODOMETRY", "ATTITUDE", "LOCAL_POSITION_NED")
+#: state_source "auto": an accepted ODOMETRY that has not come while LOCAL_POSITION_NED + ATTITUDE
+#: came over this long of the vehicle's time is not coming (the state is taken from those) [s].
+ODOMETRY_GRACE_S = 2.0
+#: read_params: PARAM_REQUEST_READ sent this many times at most for a name not answered.
+PARAM_ATTEMPTS = 3
+#: Arming waits this long [s, wall clock] after the streams are first asked for, for the first sample.
+FIRST_STATE_WAIT_S = 5.0
 
 
 @dataclass
@@ -62,18 +75,55 @@ class StateSample:
 
 
 class StateAssembler:
-    """ODOMETRY -> a sample; or LOCAL_POSITION_NED + ATTITUDE of the same time_boot_ms -> a sample."""
+    """ODOMETRY -> a sample; or LOCAL_POSITION_NED + ATTITUDE of the same time_boot_ms -> a sample.
+
+    ``source`` is the configured one: "odometry", "local_position" or "auto" (ODOMETRY when the vehicle
+    streams it, else LOCAL_POSITION_NED + ATTITUDE). ``active`` is the one in use: in auto it starts as
+    "odometry" and :meth:`use_local_position` switches it, on a refused ODOMETRY or, through
+    :meth:`watch_odometry`, on one accepted and never sent. The reader thread calls :meth:`take`;
+    the thread that requests the streams calls the other two."""
 
     def __init__(self, source: str) -> None:
         self.source = source
+        self.active = "local_position" if source == "local_position" else "odometry"
         self._att: tuple[int, float, float] | None = None  # (time_boot_ms, yaw, yawspeed)
+        self.seen: set[str] = set()  # which of STATE_MESSAGES have arrived
+        self.fallback_why: str | None = None  # why auto left ODOMETRY (None: it did not)
+        # Watching for an accepted ODOMETRY that never comes (auto): [vehicle time of the first
+        # LOCAL_POSITION_NED + ATTITUDE pair since watch_odometry, or None]; None when not watching.
+        self._watch: list[float | None] | None = None
+        self.tripped = False  # take() fell back (the caller asks for the streams, and clears it)
+
+    def watch_odometry(self) -> None:
+        """ODOMETRY was accepted (auto): fall back when LOCAL_POSITION_NED + ATTITUDE come over
+        ODOMETRY_GRACE_S of the vehicle's time and ODOMETRY does not."""
+        if self.source == "auto" and self.active == "odometry" and "ODOMETRY" not in self.seen:
+            self._watch = [None]
+
+    def use_local_position(self, why: str) -> None:
+        self._watch = None
+        self.fallback_why = why
+        self.active = "local_position"
 
     def take(self, rx: Received) -> StateSample | None:
         msg = rx.msg
         kind = msg.get_type()
-        if self.source == "odometry":
+        if kind in STATE_MESSAGES:
+            self.seen.add(kind)
+        if self.active == "odometry":
             if kind != "ODOMETRY":
-                return None
+                watch = self._watch
+                if watch is None or not self._pair(msg, kind):
+                    return None
+                t = msg.time_boot_ms * 1e-3
+                if watch[0] is None or t < watch[0]:
+                    watch[0] = t
+                if t - watch[0] < ODOMETRY_GRACE_S:
+                    return None
+                self.use_local_position(f"ODOMETRY accepted, none in {ODOMETRY_GRACE_S:g} s")
+                self.tripped = True
+                return self._local_position(rx)
+            self._watch = None
             if msg.child_frame_id != mav.MAV_FRAME_BODY_FRD or msg.frame_id not in (
                     mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_LOCAL_FRD):
                 raise ValueError(f"ODOMETRY frames {msg.frame_id}/{msg.child_frame_id}: need LOCAL_NED/BODY_FRD")
@@ -81,16 +131,35 @@ class StateAssembler:
             yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
             x = np.array([msg.x, msg.y, msg.z, yaw, msg.vx, msg.vy, msg.vz, msg.yawspeed], dtype=float)
             return StateSample(msg.time_usec * 1e-6, x, rx.rx_time)
+        return self._local_position(rx) if self._pair(msg, kind) else None
+
+    def _pair(self, msg, kind: str) -> bool:
+        """ATTITUDE is kept; True for a LOCAL_POSITION_NED of the kept attitude's time."""
         if kind == "ATTITUDE":
             self._att = (int(msg.time_boot_ms), float(msg.yaw), float(msg.yawspeed))
-            return None
-        if kind != "LOCAL_POSITION_NED" or self._att is None or self._att[0] != msg.time_boot_ms:
-            return None
+            return False
+        return kind == "LOCAL_POSITION_NED" and self._att is not None and self._att[0] == msg.time_boot_ms
+
+    def _local_position(self, rx: Received) -> StateSample:
+        msg = rx.msg
         _, yaw, r = self._att
         c, s = math.cos(yaw), math.sin(yaw)
         u, v = c * msg.vx + s * msg.vy, -s * msg.vx + c * msg.vy
         x = np.array([msg.x, msg.y, msg.z, yaw, u, v, msg.vz, r], dtype=float)
         return StateSample(msg.time_boot_ms * 1e-3, x, rx.rx_time)
+
+
+#: The streams the companion asks for, by name.
+STREAM_IDS = {"ODOMETRY": mav.MAVLINK_MSG_ID_ODOMETRY, "ATTITUDE": mav.MAVLINK_MSG_ID_ATTITUDE,
+              "LOCAL_POSITION_NED": mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, "ESC_INFO": 290}
+_RESULTS = {None: "no answer", mav.MAV_RESULT_TEMPORARILY_REJECTED: "temporarily rejected",
+            mav.MAV_RESULT_DENIED: "denied", mav.MAV_RESULT_UNSUPPORTED: "unsupported",
+            mav.MAV_RESULT_FAILED: "failed", mav.MAV_RESULT_ACCEPTED: "accepted"}
+
+
+def result_text(res: int | None) -> str:
+    """A COMMAND_ACK's result in words ("denied"; None: "no answer")."""
+    return _RESULTS.get(res, f"result {res}")
 
 
 class Texts(Protocol):
@@ -107,7 +176,10 @@ class VehicleLink:
     def __init__(self, cfg, ep: Endpoint, counters, texts: Texts, T: float, stop: threading.Event,
                  relay: Callable[[Received], None] | None = None,
                  on_restart: Callable[[float, float], None] | None = None,
-                 on_disarmed: Callable[[], None] | None = None, want_origin: bool = True) -> None:
+                 on_disarmed: Callable[[], None] | None = None, want_origin: bool = True,
+                 others: Callable[[Received], None] | None = None,
+                 observer: Callable[[Received], None] | None = None,
+                 after_poll: Callable[[], None] | None = None) -> None:
         self.cfg = cfg
         self.ep = ep
         self.counters = counters
@@ -118,6 +190,12 @@ class VehicleLink:
         self.on_restart = on_restart
         self.on_disarmed = on_disarmed
         self.want_origin = want_origin
+        #: Beside an autopilot (one link to the router): what is not the vehicle's goes to ``others``
+        #: (the ground link), every message of the vehicle's also to ``observer`` (app/beside.py), and
+        #: ``after_poll`` runs after each poll (the ground link's timers).
+        self.others = others
+        self.observer = observer
+        self.after_poll = after_poll
         self.vehicle = (cfg.vehicle_system_id, cfg.vehicle_component_id)
         self.assembler = StateAssembler(cfg.state_source)
         self._lock = threading.Lock()
@@ -131,9 +209,18 @@ class VehicleLink:
         self.round_trip = RoundTrip()
         self._acks: dict[int, int] = {}
         self._ack_cv = threading.Condition(self._lock)
+        self._params: dict[str, tuple[float, int]] = {}  # name -> (value, arrival number): read_params
+        self._params_wanted: set[str] = set()  # the names read_params asked for (PARAM_VALUEs kept)
+        self._params_n = 0
+        self._param_cv = threading.Condition(self._lock)
+        self.stream_answers: dict[str, int | None] = {}  # SET_MESSAGE_INTERVAL's answer per stream
+        self._source_said: str | None = None
+        self._last_bad: str | None = None
+        self._streams_at: float | None = None  # when the streams were first asked for (monotonic)
         self.vehicle_heartbeat: float | None = None
         self.vehicle_seen: float | None = None
         self.vehicle_armed = False
+        self.heartbeat_says_armed = False
         self._armed_seen = False
         self._armed_candidate: tuple[bool, float, int] | None = None  # (armed, first wall, heartbeats)
         self.vehicle_mode: int | None = None
@@ -185,14 +272,24 @@ class VehicleLink:
                 except Exception as exc:  # noqa: BLE001 - bad input never stops the reader
                     self.counters.ignored += 1
                     self.texts.note(f"ignored {rx.msg.get_type()}: {exc}")
+            if self.after_poll is not None:
+                try:
+                    self.after_poll()
+                except Exception as exc:  # noqa: BLE001
+                    self.texts.note(f"after poll: {exc!r}")
 
     def on_message(self, rx: Received) -> None:
         msg = rx.msg
         kind = msg.get_type()
         if (msg.get_srcSystem(), msg.get_srcComponent()) != self.vehicle or rx.addr != self._vehicle_addr:
+            if self.others is not None and rx.addr == self._vehicle_addr:
+                self.others(rx)  # beside an autopilot: a ground station (or another component) on the router
+                return
             self.counters.ignored += 1
             return  # state and status only from the vehicle, at its address (ground stations use the GCS link)
         self.vehicle_seen = rx.rx_time  # any message: no need to wait for the next 1 Hz heartbeat
+        if self.observer is not None:
+            self.observer(rx)
         if kind != "STATUSTEXT":
             t_msg = self._vehicle_time(msg)
             if t_msg is not None:
@@ -202,11 +299,14 @@ class VehicleLink:
         if kind == "HEARTBEAT":
             self.vehicle_heartbeat = rx.rx_time
             armed = bool(msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+            self.heartbeat_says_armed = armed  # the last heartbeat, before it is believed (below)
             if not armed:
                 self._disarmed_heartbeat = rx.rx_time  # a restarted autopilot boots disarmed
             self._heartbeat_armed(armed, rx.rx_time)
             self.vehicle_mode = int(msg.custom_mode)
         elif kind == "COMMAND_ACK":
+            if msg.target_system not in (0, self.ep.system_id) or msg.target_component not in (0, self.ep.component_id):
+                return  # beside an autopilot: its answer to a ground station, routed to us too
             with self._ack_cv:
                 self._acks[int(msg.command)] = int(msg.result)
                 self._ack_cv.notify_all()
@@ -224,12 +324,23 @@ class VehicleLink:
             pass
         elif kind == "TIMESYNC":
             self.round_trip.answer(int(msg.tc1), int(msg.ts1))
+        elif kind == "PARAM_VALUE":
+            name = mavlink.param_id(msg)
+            with self._param_cv:
+                if name in self._params_wanted:
+                    # As ArduPilot sends them (PARAM_ENCODE_C_CAST): an integer's value cast to float.
+                    self._params_n += 1
+                    self._params[name] = (float(msg.param_value), self._params_n)
+                    self._param_cv.notify_all()
         else:
             try:
                 sample = self.assembler.take(rx)
             except ValueError as exc:
                 self._flag_bad(str(exc))
                 return
+            if self.assembler.tripped:  # auto: an accepted ODOMETRY that does not come
+                self.assembler.tripped = False
+                threading.Thread(target=self._request_local_position, name="restreams", daemon=True).start()
             if sample is None:
                 return
             if not np.all(np.isfinite(sample.x)) or not math.isfinite(sample.t):
@@ -363,6 +474,7 @@ class VehicleLink:
         with self._lock:
             self.counters.bad_states += 1
             self._bad_pending = why
+            self._last_bad = why
         self.new_state.set()
 
     def command(self, command: int, *params: float, retries: int | None = None) -> int | None:
@@ -393,17 +505,136 @@ class VehicleLink:
         return False
 
     def request_streams(self) -> None:
-        interval_us = 1e6 / self.cfg.state_rate_hz
-        names = ["ODOMETRY"] if self.cfg.state_source == "odometry" else ["ATTITUDE", "LOCAL_POSITION_NED"]
-        ids = {"ODOMETRY": mav.MAVLINK_MSG_ID_ODOMETRY, "ATTITUDE": mav.MAVLINK_MSG_ID_ATTITUDE,
-               "LOCAL_POSITION_NED": mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED}
-        for name in names + ["ESC_INFO"]:
-            iv = interval_us if name != "ESC_INFO" else 1e6
-            res = self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, ids.get(name, 290), iv)
-            if res != mav.MAV_RESULT_ACCEPTED:
-                self.texts.note(f"SET_MESSAGE_INTERVAL {name}: {'no answer' if res is None else f'result {res}'}")
+        """The state's streams at state_rate_hz, ESC_INFO at 1 Hz, the local frame's origin once.
+
+        The state: ODOMETRY, or LOCAL_POSITION_NED + ATTITUDE (``state_source``). In auto, ODOMETRY is
+        asked for first and anything but ACCEPTED (or, watched by the assembler, an accepted one that
+        never comes) falls back to the other two. An explicit source the vehicle refuses is an error
+        that names the source that would work; the source in use is said once."""
+        asm = self.assembler
+        if self._streams_at is None:
+            self._streams_at = time.monotonic()
+        if asm.active == "odometry":
+            res = self._set_interval("ODOMETRY", 1e6 / self.cfg.state_rate_hz)
+            if res == mav.MAV_RESULT_ACCEPTED:
+                asm.watch_odometry()
+                self._say_source()
+            elif asm.source == "auto":
+                asm.use_local_position(f"ODOMETRY {result_text(res)}")
+            else:
+                self.texts.statustext(f"ODOMETRY {result_text(res)} by the vehicle: no state; "
+                                      f"state_source local_position or auto would work", mav.MAV_SEVERITY_ERROR)
+        if asm.active == "local_position":
+            self._request_local_position()
+        self._set_interval("ESC_INFO", 1e6)
         if self.want_origin:  # the local frame's geodetic origin, for global mission items
             self.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, retries=1)
+
+    def _request_local_position(self) -> None:
+        """ATTITUDE + LOCAL_POSITION_NED at state_rate_hz (not the reader's thread: it waits for ACKs)."""
+        refused = []
+        for name in ("ATTITUDE", "LOCAL_POSITION_NED"):
+            res = self._set_interval(name, 1e6 / self.cfg.state_rate_hz)
+            if res != mav.MAV_RESULT_ACCEPTED:
+                refused.append(f"{name} {result_text(res)}")
+        if not refused:
+            self._say_source()
+        elif self.assembler.source == "local_position":
+            self.texts.statustext(f"{', '.join(refused)} by the vehicle: no state; state_source odometry or "
+                                  f"auto would work", mav.MAV_SEVERITY_ERROR)
+        else:
+            why = self.assembler.fallback_why
+            self.texts.statustext(f"no state: {why + ', ' if why else ''}{', '.join(refused)}",
+                                  mav.MAV_SEVERITY_ERROR)
+
+    def _set_interval(self, name: str, interval_us: float) -> int | None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for ``name``; its answer (recorded in ``stream_answers``)."""
+        res = self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, STREAM_IDS[name], interval_us)
+        self.stream_answers[name] = res
+        if res != mav.MAV_RESULT_ACCEPTED:
+            self.texts.note(f"SET_MESSAGE_INTERVAL {name}: {'no answer' if res is None else f'result {res}'}")
+        return res
+
+    def _say_source(self) -> None:
+        """The state source in use, once (and again when it changes)."""
+        asm = self.assembler
+        said = "ODOMETRY" if asm.active == "odometry" else "LOCAL_POSITION_NED + ATTITUDE"
+        if asm.fallback_why is not None and asm.active == "local_position":
+            said += f" ({asm.fallback_why})"
+        if said != self._source_said:
+            self._source_said = said
+            self.texts.statustext(f"state from {said}", mav.MAV_SEVERITY_INFO)
+
+    def state_missing(self, max_age_s: float) -> str | None:
+        """Why the companion has no state from the vehicle (no valid sample in the last ``max_age_s``
+        of wall clock), e.g. "no state from the vehicle (ODOMETRY denied, LOCAL_POSITION_NED not
+        received)"; None when it has."""
+        with self._lock:
+            last, bad = self._last_state, self._last_bad
+        if last is not None:
+            age = time.monotonic() - last.rx_time
+            return None if age <= max_age_s else f"no state from the vehicle for {age:.1f} s"
+        seen, answers = set(self.assembler.seen), dict(self.stream_answers)  # copies: other threads add to them
+        why = [f"{name} {result_text(res)}" if res != mav.MAV_RESULT_ACCEPTED else f"{name} not received"
+               for name, res in answers.items()
+               if name in STATE_MESSAGES and (res != mav.MAV_RESULT_ACCEPTED or name not in seen)]
+        if not answers:
+            why.append("streams not requested yet")
+        elif bad is not None:
+            why.append(bad)
+        elif not why:
+            why.append("no valid sample")
+        return f"no state from the vehicle ({', '.join(why)})"
+
+    def first_state_wait_left(self) -> float:
+        """What is left of FIRST_STATE_WAIT_S since the streams were first asked for (all of it before)."""
+        t = self._streams_at
+        return FIRST_STATE_WAIT_S if t is None else max(0.0, t + FIRST_STATE_WAIT_S - time.monotonic())
+
+    def wait_for_state(self, timeout_s: float) -> bool:
+        """Until a valid sample has arrived (True), or ``timeout_s`` [s, wall clock] (False)."""
+        end = time.monotonic() + timeout_s
+        while not self._stop.is_set():
+            with self._lock:
+                if self._last_state is not None:
+                    return True
+            if time.monotonic() >= end:
+                return False
+            time.sleep(0.01)
+        return False
+
+    def read_params(self, names, timeout_s: float = 3.0) -> dict[str, float]:
+        """The vehicle's parameters ``names`` by PARAM_REQUEST_READ, each sent up to PARAM_ATTEMPTS
+        times within ``timeout_s`` [s] until answered; a name not answered is absent from the result.
+        Values as ArduPilot sends them (PARAM_ENCODE_C_CAST: an integer parameter's value as a float).
+        Not from the reader's thread (it waits for the reader to see the PARAM_VALUEs)."""
+        names = list(dict.fromkeys(str(n) for n in names))
+        with self._param_cv:
+            self._params_wanted.update(names)
+            since = self._params_n  # answers from now on
+
+        def answered() -> dict[str, float]:  # under _param_cv
+            got = {n: self._params.get(n) for n in names}
+            return {n: g[0] for n, g in got.items() if g is not None and g[1] > since}
+
+        end = time.monotonic() + timeout_s
+        for attempt in range(PARAM_ATTEMPTS):
+            with self._param_cv:
+                missing = [n for n in names if n not in answered()]
+            if not missing or self._stop.is_set():
+                break
+            for n in missing:
+                self.ep.send(self.ep.encoder.param_request_read_encode(
+                    self.vehicle[0], self.vehicle[1], n.encode("ascii"), -1))
+            until = time.monotonic() + max(0.0, end - time.monotonic()) / (PARAM_ATTEMPTS - attempt)
+            with self._param_cv:
+                while not self._stop.is_set() and not set(missing) <= set(answered()):
+                    left = until - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._param_cv.wait(left)
+        with self._param_cv:
+            return answered()
 
     def arm_and_manual(self, force: bool = False) -> bool:
         res = self.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MANUAL_MODE)
