@@ -101,3 +101,28 @@ def test_rules_from_parameters():
 def test_profile_from_heartbeat():
     assert profile_for(mav.MAV_AUTOPILOT_ARDUPILOTMEGA) == "onboard"
     assert profile_for(mav.MAV_AUTOPILOT_INVALID) == "autopilot"
+
+
+def test_beside_an_autopilot_a_broadcast_parameter_request_for_its_names_is_left_to_it():
+    from companion.link.mavlink import Endpoint, Received
+    from companion.link.params import ParamServer, ParamSpec, ParamTable
+
+    ep = Endpoint(("127.0.0.1", 0), [], 1, 191, learn_peers=False)
+    sent, said = [], []
+    ep.send = lambda msg, to=None: sent.append(msg)
+    server = ParamServer(ParamTable([ParamSpec("MIS_SPEED", 0.5, 0.05, 2.0, False, "speed")]), ep,
+                         lambda text, sev: said.append(text))
+    enc = mav.MAVLink(None, srcSystem=255, srcComponent=190)
+
+    def rx(msg):
+        return Received(enc.decode(bytearray(msg.pack(enc))), ("127.0.0.1", 1), 0.0, b"")
+
+    for ours in (True, False):
+        server.broadcast_is_ours = ours
+        sent.clear(), said.clear()
+        server.handle(rx(enc.param_request_read_encode(1, 0, b"JS_GAIN_DEFAULT", -1)))
+        server.handle(rx(enc.param_set_encode(1, 0, b"JS_GAIN_DEFAULT", 0.7, mav.MAV_PARAM_TYPE_REAL32)))
+        assert bool(said) == ours  # the autopilot profile says "unknown parameter"; beside one, silence
+        server.handle(rx(enc.param_request_read_encode(1, 0, b"MIS_SPEED", -1)))
+        assert [m.get_type() for m in sent] == ["PARAM_VALUE"]  # ours is answered either way
+    ep.close()

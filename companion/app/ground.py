@@ -133,6 +133,7 @@ class GroundLink:
         self.ep = ep
         self.counters = GroundCounters()
         self.params = ParamServer(comp.table, self.ep, comp.statustext)
+        self.params.broadcast_is_ours = not self.shared
         self.missions = MissionServer(self.ep, comp.check_item, comp.check_mission,
                                       lambda items: comp.post(NewMission(tuple(items))),
                                       lambda seq: comp.post(SetCurrent(seq)).text or None, comp.statustext,

@@ -90,6 +90,8 @@ class ParamServer:
         self.table = table
         self.ep = endpoint
         self.notify = notify  # STATUSTEXT sender (text, severity)
+        #: False beside an autopilot: a request to every component is answered only where it is ours
+        self.broadcast_is_ours = True
 
     def _value_msg(self, name: str) -> mavlink.Message:
         spec = self.table.specs[name]
@@ -111,6 +113,15 @@ class ParamServer:
             return False
         if msg.target_component not in (0, self.ep.component_id, mav.MAV_COMP_ID_ALL):
             return False
+        # Beside an autopilot, a request to every component is mostly for the autopilot's parameters:
+        # what is not ours is left to it, silently (as ArduPilot ignores a name it does not have).
+        mine_only = not self.broadcast_is_ours and msg.target_component != self.ep.component_id
+        if mine_only and kind != "PARAM_REQUEST_LIST":
+            name = mavlink.param_id(msg)
+            index = getattr(msg, "param_index", -1)
+            if not (name in self.table.specs or (kind == "PARAM_REQUEST_READ" and 0 <= index < len(self.table.order)
+                                                 and not name)):
+                return True
         if kind == "PARAM_REQUEST_LIST":
             for name in self.table.order:
                 self.send_value(name, rx.addr)
