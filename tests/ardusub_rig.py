@@ -78,14 +78,12 @@ from __future__ import annotations
 import atexit
 import contextlib
 import os
-import queue
 import random
 import signal
 import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -93,6 +91,7 @@ from pathlib import Path
 import pytest
 
 from companion.link.mavlink import Address, Endpoint, mav
+from tests.mavproxy_console import Console  # noqa: F401 - the ArduSub tests' ground station
 
 ENV_DIR = "ARDUSUB_DIR"
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "shared" / "ardusub"
@@ -433,52 +432,6 @@ class ArduSubRig:
             import shutil
 
             shutil.rmtree(self.workdir, ignore_errors=True)
-
-
-class Console:
-    """MAVProxy's console over pipes (a line reader thread; bounded waits)."""
-
-    def __init__(self, cmd: list[str], cwd: Path) -> None:
-        self.proc = subprocess.Popen(cmd, cwd=cwd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True, bufsize=1, start_new_session=True)
-        self.lines: queue.Queue[str] = queue.Queue()
-        self.all: list[str] = []
-        threading.Thread(target=self._pump, daemon=True).start()
-
-    def _pump(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.all.append(line.rstrip())
-            self.lines.put(line.rstrip())
-
-    def send(self, line: str) -> None:
-        assert self.proc.stdin is not None
-        self.proc.stdin.write(line + "\n")
-        self.proc.stdin.flush()
-
-    def expect(self, pattern: str, timeout: float = 30.0) -> str:
-        import re
-
-        rx = re.compile(pattern)
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            try:
-                line = self.lines.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            if rx.search(line):
-                return line
-        raise AssertionError(f"MAVProxy never printed /{pattern}/ within {timeout:g} s; last lines:\n"
-                             + "\n".join(self.all[-30:]))
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                self.send("exit")
-                self.proc.wait(timeout=5)
-            except (OSError, subprocess.TimeoutExpired):
-                pass
-        stop_group(self.proc)
 
 
 HOME_LINE = "0\t1\t0\t16\t0\t0\t0\t0\t33.810313\t-118.393867\t0.000000\t1"

@@ -4,12 +4,9 @@ completion with every MISSION_ITEM_REACHED, and the tracking error reported from
 
 from __future__ import annotations
 
-import queue
-import re
 import shutil
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -18,55 +15,12 @@ import pytest
 from companion.config import CONFIG_DIR
 from companion.link.mavlink import read_tlog
 from companion.process import free_udp_port, start_sitl, stop_process
+from tests.mavproxy_console import Console
 
 MAVPROXY = shutil.which("mavproxy.py") or str(Path(sys.executable).parent / "mavproxy.py")
 WAYPOINTS = CONFIG_DIR / "missions" / "harbour.waypoints"
 
 pytestmark = pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="MAVProxy not installed")
-
-
-class Console:
-    """MAVProxy's console over pipes: send a command line, wait for a line matching a pattern."""
-
-    def __init__(self, cmd: list[str], cwd: Path) -> None:
-        self.proc = subprocess.Popen(cmd, cwd=cwd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True, bufsize=1, start_new_session=True)
-        self.lines: queue.Queue[str] = queue.Queue()
-        self.all: list[str] = []
-        threading.Thread(target=self._pump, daemon=True).start()
-
-    def _pump(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.all.append(line.rstrip())
-            self.lines.put(line.rstrip())
-
-    def send(self, line: str) -> None:
-        assert self.proc.stdin is not None
-        self.proc.stdin.write(line + "\n")
-        self.proc.stdin.flush()
-
-    def expect(self, pattern: str, timeout: float = 30.0) -> re.Match:
-        rx = re.compile(pattern)
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            try:
-                line = self.lines.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            m = rx.search(line)
-            if m:
-                return m
-        tail = "\n".join(self.all[-40:])
-        raise AssertionError(f"MAVProxy never printed /{pattern}/ within {timeout:g} s; last lines:\n{tail}")
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                self.send("exit")
-                self.proc.wait(timeout=10)
-            except (OSError, subprocess.TimeoutExpired):
-                stop_process(self.proc)
 
 
 def test_mavproxy_uploads_and_flies_a_waypoint_mission(tmp_path):
