@@ -632,7 +632,8 @@ def test_mavsdk_mission_plugin_items_accepted_and_first_item_flown(tmp_path):
 # ----- mission_raw: the harbour mission flown to completion ----------------------------------------
 def mavproxy_reference(tmp_path: Path) -> dict | None:
     """MAVProxy's session of the same mission on the same SITL (tests/test_mavproxy.py's steps)."""
-    from tests.test_mavproxy import MAVPROXY, Console
+    from tests.mavproxy_console import Console
+    from tests.test_mavproxy import MAVPROXY
 
     if not Path(MAVPROXY).exists():
         return None

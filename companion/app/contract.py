@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from companion.app.supervisor import PilotInput  # noqa: F401 - a request that is the supervisor's event as it is
 from companion.core.plan import MissionItem, Origin, PlanLimits
 
 if TYPE_CHECKING:
@@ -81,13 +82,6 @@ class GroundStationSeen:
 class SendMissionCurrent:
     pass
 
-
-@dataclass(frozen=True)
-class PilotInput:
-    """Beside an autopilot: a ground station's sticks off neutral (``what``) from ``src``."""
-
-    src: str
-    what: str
 
 
 @dataclass(frozen=True)

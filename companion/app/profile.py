@@ -7,7 +7,9 @@ anything else (the bundled SITL says MAV_AUTOPILOT_INVALID: it is a vehicle with
 makes the companion the autopilot. docs/ardusub.md.
 
 The probe sends our own heartbeat (MAV_TYPE_ONBOARD_CONTROLLER) while it waits, because a router
-(mavlink-router, MAVProxy with ``--out udpin:``) forwards to a UDP client only after hearing from it.
+(mavlink-router, MAVProxy with ``--out udpin:``) forwards to a UDP client only after hearing from it,
+and asks for the vehicle's with MAV_CMD_REQUEST_MESSAGE (ArduPilot and the SITL send it at once), so
+start-up does not wait for the next 1 Hz heartbeat.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import time
 from dataclasses import replace
 
 from companion.app.config import CompanionConfig
-from companion.link.mavlink import Endpoint, mav
+from companion.link.mavlink import Endpoint, command_long, mav
 
 
 def profile_for(autopilot: int) -> str:
@@ -35,6 +37,9 @@ def probe(cfg: CompanionConfig, timeout_s: float) -> int | None:
             if time.monotonic() >= next_hb:
                 ep.send(ep.encoder.heartbeat_encode(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID,
                                                     0, 0, mav.MAV_STATE_BOOT))
+                # and ask for its heartbeat now rather than wait up to a second for the next one
+                ep.send(command_long(ep, (cfg.vehicle_system_id, cfg.vehicle_component_id),
+                                     mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HEARTBEAT))
                 next_hb = time.monotonic() + 0.5
             for rx in ep.poll(0.05):
                 m = rx.msg

@@ -45,7 +45,6 @@ from companion.app.supervisor import (
     Stopped,
     Supervisor,
 )
-from companion.app.supervisor import PilotInput as SupervisorPilotInput
 from companion.app.vehicle import StateSample
 from companion.core.mission import Mission
 from companion.core.plan import MissionItem, PlanError, check_item, compile_items
@@ -95,7 +94,7 @@ class Requests:
             self.send_mission_current()
             return Reply()
         if isinstance(request, PilotInput):
-            self._post(SupervisorPilotInput(request.src, request.what))
+            self._post(request)  # the supervisor's event (contract.PilotInput is supervisor.PilotInput)
             return Reply()
         raise TypeError(f"not a request: {request!r}")
 
