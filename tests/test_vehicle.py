@@ -71,7 +71,7 @@ def test_bad_toml_and_missing_file(tmp_path):
 
 def test_config_file_parses_as_documented():
     data = tomllib.loads((CONFIG_DIR / "vehicles" / "paper.toml").read_text())
-    assert set(data) == {"mass", "damping", "restoring", "limits", "command"}
+    assert set(data) == {"mass", "damping", "restoring", "limits", "command", "thrusters"}
 
 
 def test_a_config_error_survives_pickling_as_itself():

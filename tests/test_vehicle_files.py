@@ -55,8 +55,8 @@ def test_fingerprint_follows_every_parameter_and_not_the_file_name(tmp_path):
 
     for field in dataclasses.fields(paper):
         value = getattr(paper, field.name)
-        if value is None:
-            continue
+        if value is None or not field.metadata.get("fingerprint", True):
+            continue  # thrusters: left out on purpose (tests/test_vehicle_thrusters.py)
         changed = (value * 1.001 if isinstance(value, float)
                    else tuple(v * 1.001 if i == len(value) - 1 else v for i, v in enumerate(value)))
         assert dataclasses.replace(paper, **{field.name: changed}).fingerprint() != paper.fingerprint(), field.name

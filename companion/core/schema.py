@@ -57,6 +57,10 @@ class Section:
     def has(self, name: str) -> bool:
         return name in self._data
 
+    def keys(self) -> list[str]:
+        """The table's keys as written (for tables whose keys are data, e.g. ESC indices)."""
+        return [str(k) for k in self._data]
+
     def raw(self, name: str, default: Any = ...) -> Any:
         self._seen.add(name)
         if name not in self._data:

@@ -5,14 +5,15 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import re
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
 
 import numpy as np
 
-from companion.core.schema import Section
+from companion.core.schema import ConfigError, Section
 from companion.core.thrustmap import AxisTable, TableError, ThrustMap, check_table
 
 #: State order of eq. (3): NED position, yaw, body-frame surge/sway/heave speeds and yaw rate.
@@ -21,6 +22,50 @@ STATE_NAMES = ("x", "y", "z", "psi", "u", "v", "w", "r")
 INPUT_NAMES = ("X", "Y", "Z", "N")
 NX = 8
 NU = 4
+#: The most ESCs a ``[thrusters]`` table may name (ESC indices 0..31; ArduPilot's ESC telemetry has 32 slots).
+MAX_MOTORS = 32
+
+
+@dataclass(frozen=True)
+class ThrusterTable:
+    """The vehicle's motors and what each does on the 4-DOF axes (``[thrusters]`` of a vehicle file).
+
+    Attributes:
+        esc: each motor's ESC index, 0-based, in ArduPilot's motor order (motor 1 = ESC 0 = SERVO1
+            with the default servo functions): the index its ESC telemetry (ESC_TELEMETRY_*,
+            DroneCAN esc.Status ``esc_index``) carries. Strictly increasing.
+        factors: per motor its factors on (X, Y, Z, N): how much of a unit axis demand that motor is
+            given (ArduPilot's forward, lateral, -throttle and yaw factors). Z is NED (down positive),
+            so a vertical thruster that pushes the vehicle down on a forward output has z = +1 (where
+            ArduPilot's throttle factor, up positive, is -1).
+    """
+
+    esc: tuple[int, ...]
+    factors: tuple[tuple[float, float, float, float], ...]
+
+    def __post_init__(self) -> None:
+        if len(self.esc) != len(self.factors) or not self.esc:
+            raise ValueError(f"{len(self.esc)} ESC indices for {len(self.factors)} factor rows")
+        if any(b <= a for a, b in zip(self.esc, self.esc[1:], strict=False)) or self.esc[0] < 0:
+            raise ValueError(f"ESC indices must be >= 0 and strictly increasing, got {self.esc}")
+
+    @classmethod
+    def identity(cls) -> ThrusterTable:
+        """One motor per axis, ESC i driving axis i (X, Y, Z, N): the paper's vehicle, and the table of
+        a vehicle file without ``[thrusters]``."""
+        return cls((0, 1, 2, 3), tuple(tuple(1.0 if j == i else 0.0 for j in range(NU))  # type: ignore[misc]
+                                        for i in range(NU)))
+
+    @property
+    def n_motors(self) -> int:
+        return len(self.esc)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """(n_motors, 4) factors, read-only: a motor's output share is ``matrix @ axis_demand``."""
+        arr = np.array(self.factors, dtype=float).reshape(len(self.esc), NU)
+        arr.setflags(write=False)
+        return arr
 
 
 @dataclass(frozen=True)
@@ -39,6 +84,9 @@ class VehicleParams:
             MANUAL_CONTROL +-1000) per axis, [N, N, N, N m]; ``None`` means the thrust limits.
         thrust_table: per axis (X, Y, Z, N) its command -> force table ``(demands, forces)`` or None
             (linear by ``full_scale``); ``None`` for all axes linear. See :mod:`companion.core.thrustmap`.
+        thrusters: the motors and their axis factors (``[thrusters]``), ``None`` for one motor per axis
+            (:meth:`ThrusterTable.identity`); :attr:`motor_table` gives the table either way. Not part of
+            :meth:`fingerprint` (see there).
     """
 
     mass: tuple[float, float, float, float]
@@ -50,6 +98,12 @@ class VehicleParams:
     thrust_limits: tuple[float, float, float, float]
     full_scale: tuple[float, float, float, float] | None = None
     thrust_table: tuple[AxisTable | None, AxisTable | None, AxisTable | None, AxisTable | None] | None = None
+    # Left out of the fingerprint: the table says which motor makes which axis's force (for the ESC
+    # telemetry's fault decisions and a mixer), not what force a command makes; the dynamics a model
+    # learns are those of the axis forces (thrust_table / full_scale), the same with or without it. With
+    # it in, the shipped bluerov2-heavy and ardusub-sitl models (config/models/*/nn1.json, whose
+    # meta.vehicle fingerprints are checked on loading) would no longer load for their own vehicles.
+    thrusters: ThrusterTable | None = field(default=None, metadata={"fingerprint": False})
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], source: str = "<vehicle>") -> VehicleParams:
@@ -87,17 +141,20 @@ class VehicleParams:
             if command.has("table"):
                 table = _tables(command.section("table"), thrusts)
             command.done()
+        thrusters = _thrusters(root.section("thrusters")) if root.has("thrusters") else None
         root.done()
         return cls(masses, linear, quadratic, weight, buoyancy, speeds, thrusts, full_scale,  # type: ignore[arg-type]
-                   table)
+                   table, thrusters)
 
     def fingerprint(self) -> str:
         """sha256 (hex) over every field of this object, canonically: what a model trained on this vehicle
         records and is checked against when loaded. A field added to the class is included by itself; a
         field at its default value is left out, so an optional field added later does not change the
-        fingerprint of a vehicle that does not use it."""
+        fingerprint of a vehicle that does not use it. Fields marked ``fingerprint: False`` in their
+        metadata (``thrusters``) are left out too."""
         data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
-                if f.default is dataclasses.MISSING or getattr(self, f.name) != f.default}
+                if f.metadata.get("fingerprint", True)
+                and (f.default is dataclasses.MISSING or getattr(self, f.name) != f.default)}
         canonical = json.dumps(_plain(data), sort_keys=True, separators=(",", ":"), default=_canonical)
         return hashlib.sha256(canonical.encode()).hexdigest()
 
@@ -131,6 +188,11 @@ class VehicleParams:
                 fs[i] = t[1][-1]
         fs.setflags(write=False)
         return fs
+
+    @property
+    def motor_table(self) -> ThrusterTable:
+        """The motors and their axis factors: ``[thrusters]``, or one motor per axis without it."""
+        return self.thrusters if self.thrusters is not None else ThrusterTable.identity()
 
     @cached_property
     def thrust_map(self) -> ThrustMap:
@@ -171,6 +233,36 @@ def _tables(section: Section, limits: tuple[float, ...]) -> tuple[AxisTable | No
         out.append(table)
     section.done()
     return tuple(out)
+
+
+_ESC_KEY = re.compile(r"(0|[1-9][0-9]?)")
+
+
+def _thrusters(section: Section) -> ThrusterTable:
+    """``[thrusters]``: per motor ``<ESC index> = [x, y, z, n]`` (its factors on the four axes).
+
+    Each motor must move at least one axis, and each axis must have at least one motor: an axis that no
+    motor drives could never be reported failed or degraded, and its thrust limit would be a fiction."""
+    keys = section.keys()
+    if not keys:
+        raise ConfigError(section.source, section.prefix, "is empty: give one `<ESC index> = [x, y, z, n]` "
+                                                          "per motor, or leave the table out (one motor per axis)")
+    rows: list[tuple[int, tuple[float, ...]]] = []
+    for key in keys:
+        if not _ESC_KEY.fullmatch(key) or int(key) >= MAX_MOTORS:
+            raise section.error(key, f"not an ESC index: the keys of [thrusters] are ESC indices 0..{MAX_MOTORS - 1} "
+                                     "(0-based, ArduPilot's motor order), e.g. `0 = [1.0, 0.0, 0.0, 0.0]`")
+        factors = section.vector(key, NU)
+        if not any(factors):
+            raise section.error(key, "moves none of x, y, z, n (all factors 0): leave the motor out")
+        rows.append((int(key), factors))
+    section.done()
+    rows.sort()
+    matrix = np.array([f for _, f in rows])
+    for j, axis in enumerate(TABLE_AXES):
+        if not np.any(matrix[:, j]):
+            raise ConfigError(section.source, section.prefix, f"no motor drives axis {axis} (every factor {j} is 0)")
+    return ThrusterTable(tuple(i for i, _ in rows), tuple(f for _, f in rows))  # type: ignore[arg-type]
 
 
 def _plain(value: Any) -> Any:
