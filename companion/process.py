@@ -196,6 +196,10 @@ def run_companion(
         from companion.sim import fault_summary
 
         summary["thruster_faults"] = fault_summary(ap)
+    if comp.esc.seen or comp.esc.decisions:  # ESC telemetry's decisions (core/escstate.py, docs/controller.md)
+        from companion.core.escstate import summary as esc_summary
+
+        summary["esc_telemetry"] = esc_summary(comp.esc)
     if summary_path:
         Path(summary_path).parent.mkdir(parents=True, exist_ok=True)
         Path(summary_path).write_text(json.dumps(summary, indent=1))

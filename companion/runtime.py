@@ -51,10 +51,11 @@ from companion.app.supervisor import (
 from companion.app.telemetry import Telemetry
 from companion.app.vehicle import VehicleLink
 from companion.core.autopilot import Autopilot
+from companion.core.escstate import EscState
 from companion.core.mission import Mission
 from companion.core.plan import MissionItem, Origin, PlanLimits
 from companion.core.schema import ConfigError
-from companion.link import mavlink
+from companion.link import mavlink, thrust
 from companion.link.mavlink import Endpoint, mav
 from companion.link.output import Output, make_output
 from companion.tuning import Tunables, apply, make_table
@@ -169,6 +170,12 @@ class Companion(Requests, ControlLoop):
                                 if self.onboard else None,
                                 after_poll=(lambda: self.gcs.service() if self.gcs is not None else None)
                                 if self.onboard else None)
+        #: The motors' health from ESC telemetry (core/escstate.py): ESC_TELEMETRY_* on the vehicle link,
+        #: esc.Status on a CAN output; the control loop feeds it and acts on its decisions.
+        self.esc = EscState(autopilot.params.motor_table)
+        self.link.esc_indices = self.esc.table.esc
+        self._esc_eta = np.ones(4)  # the efficiency the telemetry last told the autopilot
+        self._hook_esc_telemetry()
         self.exit_reason: str | None = None  # why a --start run ended without completing
         self._threads: list[threading.Thread] = []
         self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="nmpc")
@@ -415,11 +422,41 @@ class Companion(Requests, ControlLoop):
             self._limited[text] = now
             self.statustext(text, severity)
 
+    def _esc_command(self, tau: np.ndarray) -> None:
+        """What the motors were just told (the normalised axis demand), for the ESC telemetry's test."""
+        self.esc.command(self.link.vehicle_time_now(), thrust.normalise(tau, thrust.scale_of(self.full_scale)))
+
+    def _esc_decide(self, t: float) -> bool:
+        """The ESC telemetry since the last tick into core/escstate.py, its decisions said (STATUSTEXT,
+        log line, the run's events); True when the autopilot's faults changed (set_efficiency)."""
+        for t_r, esc, rpm, count in self.link.take_esc_reports():
+            self.esc.report(t_r, esc, rpm, count)
+        for dec in self.esc.update(t):
+            self.statustext(dec.text, mav.MAV_SEVERITY_WARNING)
+            self._note(f"ESC telemetry: ESC {dec.esc} {dec.state} ({dec.why}) at t={dec.t:.2f} s, "
+                       f"axis eta {', '.join(f'{e:.2f}' for e in dec.eta)}")
+        # A partly lost axis: the model is told the share left (u = eta tau); a failed one (eta 0) goes
+        # the failed-axis way (the loop's set_failed_axes), so it is told 1 here.
+        eta = self.esc.eta()
+        told = np.where(eta > 0.0, eta, 1.0)
+        if np.array_equal(told, self._esc_eta):
+            return False
+        self._esc_eta = told
+        self.ap.set_efficiency(told)
+        return True
+
+    def _hook_esc_telemetry(self) -> None:
+        """A CAN output's esc.Status (its node hears the vehicle's ESCs) into the ESC telemetry."""
+        can_out = getattr(self.output, "out", None)
+        if can_out is not None and hasattr(can_out, "on_esc_status"):
+            can_out.on_esc_status = self.link.esc_report
+
     def _send(self, tau: np.ndarray) -> None:
         lim = self.ap.params.thrust_limit_array
         safe = np.clip(np.where(np.isfinite(tau), tau, 0.0), -lim, lim)  # never an out-of-limit command
         self._released = False
         self.output.send(safe)
+        self._esc_command(safe)
 
     def _idle(self) -> None:
         """Nothing to fly: neutral thrust where the companion is the autopilot; beside one, the sticks
@@ -433,3 +470,4 @@ class Companion(Requests, ControlLoop):
         if not self._released:
             self._released = True
             self.output.release()  # neutral, then the channels released (output.release_overrides)
+            self._esc_command(np.zeros(4))

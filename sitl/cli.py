@@ -70,7 +70,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                        signing_key=signing_key, link_loss=args.link_loss, link_dup=args.link_dup,
                        link_reorder=args.link_reorder, link_latency_ms=args.link_latency_ms,
                        link_seed=args.link_seed, link_outages=outages, lockstep_wait_s=args.lockstep_wait_s,
-                       hull_height=args.hull_height, esc_reports=not args.no_esc_reports)
+                       hull_height=args.hull_height,
+                       esc_reports=0 if args.no_esc_reports else 2 if args.esc_telemetry else 1)
     try:
         vehicle = SitlVehicle(params, scenario, opts, can=can)
     except OSError as exc:
@@ -154,8 +155,12 @@ def build_parser() -> argparse.ArgumentParser:
     faults.add_argument("--link-seed", type=int, default=0, help="the faults' random seed (default 0)")
     faults.add_argument("--link-outage-at", action="append", default=[], metavar="T:S",
                         help="no link for S seconds from vehicle time T (repeatable)")
-    faults.add_argument("--no-esc-reports", action="store_true",
-                        help="send no ESC_INFO / ESC_STATUS, as a stock vehicle (SIM_ESC_REPORT 0)")
+    esc = faults.add_mutually_exclusive_group()
+    esc.add_argument("--no-esc-reports", action="store_true",
+                     help="send no ESC_INFO / ESC_STATUS, as a stock vehicle (SIM_ESC_REPORT 0)")
+    esc.add_argument("--esc-telemetry", action="store_true",
+                     help="send ESC_TELEMETRY_1_TO_4 (rpm per motor, as ArduPilot) instead of ESC_INFO / "
+                          "ESC_STATUS (SIM_ESC_REPORT 2)")
     run.add_argument("--lockstep-wait-s", type=float, default=0.5, metavar="S",
                      help="lockstep: pass a sample left unanswered this long with the last demand (default 0.5)")
     run.set_defaults(func=_cmd_run)

@@ -135,10 +135,21 @@ def test_unknown_esc_index_is_counted_not_used():
 
 
 def test_counts_absent_each_report_is_fresh():
-    # DroneCAN esc.Status has no packet count: a message comes only while the ESC talks
+    # DroneCAN esc.Status has no packet count: a message comes only while the ESC talks, so a steady rpm
+    # is no silence; the one ESC that stops sending is
     s = EscState(ThrusterTable.identity())
     s.report(0.0, 0, 1000.0)
-    assert s.seen
+    assert s.seen and not s.reporting
+    decs = []
+    for k in range(1, 50):
+        t = k * RATE_S
+        s.command(t, [0.5] * 4)
+        for esc in range(4):
+            if esc != 3 or t < 2.0:
+                s.report(t, esc, 1000.0)
+        decs += s.update(t)
+    assert [(d.esc, d.why) for d in decs] == [(3, STOPPED)]
+    assert 2.0 + s.settings.stale_s - RATE_S <= decs[0].t <= 2.0 + s.settings.stale_s + RATE_S
 
 
 @pytest.mark.parametrize("field,value", [("rpm_min", -1.0), ("command_min", 0.0), ("command_min", 1.5),

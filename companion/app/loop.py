@@ -192,9 +192,14 @@ class ControlLoop:
                 if not was_active:
                     self.ap.resume(neutral=True)
                     was_active = True
+                # ESC telemetry (ESC_TELEMETRY_*, esc.Status; core/escstate.py): partly lost axes told now,
+                # failed ones (eta 0) with ESC_INFO's below.
+                if self._pending is None:
+                    self._esc_decide(sample.t)
                 mode = self.tunables.fault_detect  # FLT_DETECT: 2 auto, on unless the vehicle reports its ESCs
-                self.ap.detecting = mode == 1 or (mode == 2 and not self.link.esc_reporting)
-                reported = self.link.failed_reported
+                esc_decides = self.link.esc_reporting or self.esc.reporting  # ESC_INFO, or every motor's rpm
+                self.ap.detecting = mode == 1 or (mode == 2 and not esc_decides)
+                reported = self.link.failed_reported | self.esc.failed_axes()
                 if reported != failed_now and self._pending is None:
                     self.ap.set_failed_axes(set(reported))
                     failed_now = reported

@@ -297,6 +297,7 @@ class Requests:
                 else:
                     self.output.close()
                     self.output = out
+                    self._hook_esc_telemetry()
                     self.statustext(f"thrust output now {new.transport}", mav.MAV_SEVERITY_NOTICE)
             if new.thruster_pins != self.tunables.thruster_pins and self.ap.detector is not None:
                 for axis, (old, pin) in enumerate(zip(self.tunables.thruster_pins, new.thruster_pins, strict=True)):

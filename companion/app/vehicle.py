@@ -151,7 +151,14 @@ class StateAssembler:
 
 #: The streams the companion asks for, by name.
 STREAM_IDS = {"ODOMETRY": mav.MAVLINK_MSG_ID_ODOMETRY, "ATTITUDE": mav.MAVLINK_MSG_ID_ATTITUDE,
-              "LOCAL_POSITION_NED": mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, "ESC_INFO": 290}
+              "LOCAL_POSITION_NED": mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, "ESC_INFO": 290,
+              "ESC_TELEMETRY_1_TO_4": mav.MAVLINK_MSG_ID_ESC_TELEMETRY_1_TO_4,
+              "ESC_TELEMETRY_5_TO_8": mav.MAVLINK_MSG_ID_ESC_TELEMETRY_5_TO_8,
+              "ESC_TELEMETRY_9_TO_12": mav.MAVLINK_MSG_ID_ESC_TELEMETRY_9_TO_12}
+#: ArduPilot's ESC telemetry, four ESCs per message: name -> the first ESC index it carries.
+ESC_TELEMETRY = {"ESC_TELEMETRY_1_TO_4": 0, "ESC_TELEMETRY_5_TO_8": 4, "ESC_TELEMETRY_9_TO_12": 8}
+#: The rate ESC telemetry is asked for [Hz] (core/escstate.py decides within about 0.5 s of reports).
+ESC_TELEMETRY_HZ = 5.0
 _RESULTS = {None: "no answer", mav.MAV_RESULT_TEMPORARILY_REJECTED: "temporarily rejected",
             mav.MAV_RESULT_DENIED: "denied", mav.MAV_RESULT_UNSUPPORTED: "unsupported",
             mav.MAV_RESULT_FAILED: "failed", mav.MAV_RESULT_ACCEPTED: "accepted"}
@@ -229,6 +236,12 @@ class VehicleLink:
         #: Whether the vehicle has sent an ESC report (ESC_INFO) since start: FLT_DETECT 2 (auto) runs the
         #: fault detector only where it has not (a stock vehicle's ESCs say nothing).
         self.esc_reporting = False
+        #: ESC telemetry (ESC_TELEMETRY_*; DroneCAN esc.Status through :meth:`esc_report`): (vehicle time,
+        #: ESC index, rpm, count or None) since the control loop last took them (core/escstate.py).
+        self._esc_reports: list[tuple[float, int, float, int | None]] = []
+        #: The ESC indices the vehicle's motors have (its [thrusters] table): which ESC_TELEMETRY groups
+        #: are asked for.
+        self.esc_indices: tuple[int, ...] = (0, 1, 2, 3)
         self.clock_reset = threading.Event()
         self._vehicle_clock = -math.inf  # the latest time any of the vehicle's timed messages carried
         self._vehicle_clock_wall = 0.0
@@ -264,6 +277,27 @@ class VehicleLink:
         """The thrust axes the vehicle's ESC reports say have failed."""
         with self._lock:
             return self._failed_reported
+
+    def take_esc_reports(self) -> list[tuple[float, int, float, int | None]]:
+        """The ESC telemetry reports since the last call: (vehicle time, ESC index, rpm, count or None)."""
+        with self._lock:
+            out, self._esc_reports = self._esc_reports, []
+        return out
+
+    def esc_report(self, esc: int, rpm: float, count: int | None = None) -> None:
+        """One ESC's telemetry from another transport (DroneCAN esc.Status), stamped with the vehicle's
+        clock as it is now."""
+        with self._lock:
+            self._esc_reports.append((self._esc_time(), int(esc), float(rpm), count))
+
+    def _esc_time(self) -> float:
+        """The vehicle's time now, for telemetry that carries none: its newest timed message's."""
+        t = self._vehicle_clock
+        return t if math.isfinite(t) else 0.0
+
+    def vehicle_time_now(self) -> float:
+        """The vehicle's clock as its newest timed message set it [s] (0 before any)."""
+        return self._esc_time()
 
     # ----- the reader thread ------------------------------------------------------------------------
     def reader(self) -> None:
@@ -320,6 +354,11 @@ class VehicleLink:
                                if 0 <= i - msg.index < 4 and msg.failure_flags[i - msg.index] & FAILURE_MASK)
             with self._lock:
                 self._failed_reported = failed
+        elif kind in ESC_TELEMETRY:
+            first = ESC_TELEMETRY[kind]
+            t = self._esc_time()
+            with self._lock:
+                self._esc_reports.extend((t, first + i, float(msg.rpm[i]), int(msg.count[i])) for i in range(4))
         elif kind == "GPS_GLOBAL_ORIGIN":
             if mavlink.finite(msg.latitude, msg.longitude, msg.altitude) and abs(msg.latitude) <= 90e7 \
                     and abs(msg.longitude) <= 180e7:
@@ -509,7 +548,8 @@ class VehicleLink:
         return False
 
     def request_streams(self) -> None:
-        """The state's streams at state_rate_hz, ESC_INFO at 1 Hz, the local frame's origin once.
+        """The state's streams at state_rate_hz, ESC_INFO at 1 Hz, ESC_TELEMETRY_* at ESC_TELEMETRY_HZ, the
+        local frame's origin once.
 
         The state: ODOMETRY, or LOCAL_POSITION_NED + ATTITUDE (``state_source``). In auto, ODOMETRY is
         asked for first and anything but ACCEPTED (or, watched by the assembler, an accepted one that
@@ -531,6 +571,11 @@ class VehicleLink:
         if asm.active == "local_position":
             self._request_local_position()
         self._set_interval("ESC_INFO", 1e6)
+        # ArduPilot's ESC telemetry (ArduSub sends none of ESC_INFO): the groups that hold our motors. A
+        # vehicle without ESC telemetry answers DENIED (or sends nothing): the detector decides then.
+        for name, first in ESC_TELEMETRY.items():
+            if any(first <= e < first + 4 for e in self.esc_indices):
+                self._set_interval(name, 1e6 / ESC_TELEMETRY_HZ)
         if self.want_origin:  # the local frame's geodetic origin, for global mission items
             self.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, retries=1)
 

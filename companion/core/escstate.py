@@ -18,7 +18,7 @@ A motor is **failed** when
   turn, so ``command_min`` sits above ArduSub's 25 us = 1/16); or
 - *its reports stop*: no fresh report for ``stale_s`` while another motor's come on (a fresh report
   is one whose count or rpm changed: ArduPilot repeats an ESC's last data in its slot, and fills the
-  slots of ESCs without telemetry with zeros).
+  slots of ESCs without telemetry with zeros; a message without a count, DroneCAN's, is fresh).
 
 It is **healthy** again when a fresh report says it turns (``|rpm| >= rpm_min``). A motor that has
 never sent a fresh report has no telemetry: it is neither failed nor counted as reporting
@@ -134,9 +134,10 @@ class EscState:
             return
         m = self._motors[i]
         s = self.settings
-        fresh = m.rpm is not None and (rpm != m.rpm or (count is not None and count != m.count))
-        if count is None and m.rpm is None:
+        if count is None:
             fresh = True  # a message without a count (DroneCAN esc.Status) comes only while the ESC talks
+        else:
+            fresh = m.rpm is not None and (rpm != m.rpm or count != m.count)
         m.rpm, m.count = float(rpm), count
         m.reports += 1
         if fresh:

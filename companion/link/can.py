@@ -4,6 +4,10 @@ Output (the companion): ``uavcan.equipment.actuator.ArrayCommand`` with one forc
 (actuator ids 0..3 = X, Y, Z, N; command_type 2 = force [N] / torque [N m], float16), or
 ``uavcan.equipment.esc.RawCommand`` with the normalised demand as int14 per axis.
 Input (the SITL's plant): the same two messages, turned back into a normalised demand.
+ESC telemetry: the SITL's plant publishes ``uavcan.equipment.esc.Status`` per motor (esc_index, rpm,
+error_count, voltage, current, temperature, power_rating_pct) with :meth:`CanInput.publish_esc_status`;
+the companion's :class:`CanOutput` hands each one received to ``on_esc_status(esc_index, rpm)``
+(core/escstate.py decides from them).
 
 The bus is python-can's: ``interface = "virtual"`` connects buses of the same channel inside one
 process (tests); ``"socketcan"`` with ``channel = "can0"`` is the choice on hardware. A dronecan node
@@ -103,6 +107,16 @@ class CanOutput:
         self._dc = dronecan
         self.node = _make_node(settings)
         self.sent = 0
+        #: Called with (esc_index, rpm) for each esc.Status received (the vehicle's ESC telemetry), or None.
+        self.on_esc_status = None
+        self.esc_status_received = 0
+        self.node.add_handler(dronecan.uavcan.equipment.esc.Status, self._on_esc_status)
+
+    def _on_esc_status(self, event) -> None:
+        m = event.message
+        self.esc_status_received += 1
+        if self.on_esc_status is not None:
+            self.on_esc_status(int(m.esc_index), float(m.rpm))
 
     def send(self, tau: np.ndarray) -> None:
         n = thrust.normalise(tau, self.full_scale)
@@ -140,6 +154,20 @@ class CanInput:
         self.rejected = 0
         self.node.add_handler(dronecan.uavcan.equipment.actuator.ArrayCommand, self._on_array)
         self.node.add_handler(dronecan.uavcan.equipment.esc.RawCommand, self._on_raw)
+        self._dc = dronecan
+        self.esc_status_sent = 0
+
+    def publish_esc_status(self, rpm: dict[int, int], error_count: dict[int, int] | None = None) -> None:
+        """One ``uavcan.equipment.esc.Status`` per motor: ESC index -> rpm (signed, int18), as each ESC
+        of a DroneCAN vehicle publishes its own."""
+        status = self._dc.uavcan.equipment.esc.Status
+        for esc, value in sorted(rpm.items()):
+            if not 0 <= esc <= 31:
+                continue  # esc_index is 5 bits
+            self.node.broadcast(status(esc_index=esc, rpm=max(-(1 << 17), min(int(value), (1 << 17) - 1)),
+                                       error_count=(error_count or {}).get(esc, 0), voltage=16.0, current=0.0,
+                                       temperature=298.15, power_rating_pct=0))
+            self.esc_status_sent += 1
 
     def _on_array(self, event) -> None:
         demand = np.full(4, np.nan)

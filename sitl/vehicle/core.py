@@ -22,9 +22,23 @@ from sitl.link_faults import FaultyEndpoint, LinkFaults
 from sitl.plant import Plant
 from sitl.scenario import Scenario
 from sitl.vehicle.commands import Commands
-from sitl.vehicle.options import DEFAULT_RATES, ESC_STREAMS, LOCKSTEP_FRAME_S, MANUAL, SIMULATED_MODES, SitlOptions
+from sitl.vehicle.options import (
+    DEFAULT_RATES,
+    ESC_REPORT_INFO,
+    ESC_REPORT_NONE,
+    ESC_REPORT_TELEMETRY,
+    ESC_STREAMS,
+    ESC_TELEMETRY_STREAMS,
+    LOCKSTEP_FRAME_S,
+    MANUAL,
+    SIMULATED_MODES,
+    SitlOptions,
+)
 from sitl.vehicle.parameters import SimParameters
-from sitl.vehicle.streams import stream_message
+from sitl.vehicle.streams import motor_rpm, stream_message
+
+#: The CAN bus's ESCs publish esc.Status every this long of the vehicle's clock [us] (5 Hz).
+CAN_ESC_STATUS_US = 200_000
 
 
 class SitlVehicle(SimParameters, Commands):
@@ -67,6 +81,8 @@ class SitlVehicle(SimParameters, Commands):
         self._stop = threading.Event()
         self._next_hb = 0.0
         self._esc_counter = 0
+        self._next_can_esc_us = 0
+        self._esc_telemetry_count: dict[str, int] = {}  # ESC_TELEMETRY's count per message (SIM_ESC_REPORT 2)
         self._last_flags: list[int] | None = None
         self.rx_ignored = 0
         self.first_command_wall: float | None = None
@@ -184,6 +200,11 @@ class SitlVehicle(SimParameters, Commands):
             # Next sample on the stream's grid (the clock may have jumped past several).
             self.next_us[name] = (self.t_us // iv + 1) * iv
             sent_trigger |= name == trig
+        if self.can is not None and int(self.opt.esc_reports) != ESC_REPORT_NONE \
+                and self.t_us >= self._next_can_esc_us and hasattr(self.can, "publish_esc_status"):
+            # The CAN bus's ESCs publish esc.Status each (SIM_ESC_REPORT 0 withholds them too).
+            self._next_can_esc_us = (self.t_us // CAN_ESC_STATUS_US + 1) * CAN_ESC_STATUS_US
+            self.can.publish_esc_status(motor_rpm(self._applied, self.full_scale, self.params.motor_table))
         flags = self.failure_flags()
         if flags != self._last_flags:
             if self._last_flags is not None:
@@ -191,12 +212,19 @@ class SitlVehicle(SimParameters, Commands):
             self._last_flags = flags
         return sent_trigger
     def _send_stream(self, name: str) -> None:
-        if name in ESC_STREAMS and not self.opt.esc_reports:
-            return  # SIM_ESC_REPORT 0: a stock vehicle's ESCs say nothing
+        mode = int(self.opt.esc_reports)
+        if name in ESC_STREAMS and mode != ESC_REPORT_INFO:
+            return  # SIM_ESC_REPORT 0: a stock vehicle's ESCs say nothing; 2: ESC_TELEMETRY instead
+        if name in ESC_TELEMETRY_STREAMS and mode != ESC_REPORT_TELEMETRY:
+            return
+        counter = self._esc_counter
         if name == "ESC_INFO":
             self._esc_counter += 1
+            counter = self._esc_counter
+        elif name in ESC_TELEMETRY_STREAMS:
+            self._esc_telemetry_count[name] = counter = self._esc_telemetry_count.get(name, 0) + 1
         msg = stream_message(name, self.ep.encoder, self.t_us, self.plant.x, self.opt.origin, self._applied,
-                             self.full_scale, self.failure_flags, self._esc_counter)
+                             self.full_scale, self.failure_flags, counter, self.params.motor_table)
         if msg is not None:
             self._send(msg)
 

@@ -17,8 +17,18 @@ MODES = {"STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "CIRC
 MANUAL = MODES["MANUAL"]
 SIMULATED_MODES = frozenset({MANUAL})
 AXIS_NAMES = ("X", "Y", "Z", "N")
-#: The ESC streams SIM_ESC_REPORT 0 withholds.
+#: The ESC streams SIM_ESC_REPORT 1 sends (and 0 and 2 withhold).
 ESC_STREAMS = frozenset({"ESC_INFO", "ESC_STATUS"})
+#: The ESC streams SIM_ESC_REPORT 2 sends instead, as ArduPilot does (ardupilotmega dialect): four ESCs
+#: (motors by ESC index, the vehicle file's [thrusters]) per message.
+ESC_TELEMETRY_STREAMS = ("ESC_TELEMETRY_1_TO_4", "ESC_TELEMETRY_5_TO_8", "ESC_TELEMETRY_9_TO_12")
+#: SIM_ESC_REPORT's values: 0 nothing (a stock vehicle's PWM ESCs), 1 ESC_INFO / ESC_STATUS (the
+#: bundled SITL's own), 2 ESC_TELEMETRY_* (ArduPilot's, with ESCs that have telemetry).
+ESC_REPORT_NONE, ESC_REPORT_INFO, ESC_REPORT_TELEMETRY = 0, 1, 2
+#: The SITL's rpm model for ESC_TELEMETRY: rpm = ESC_RPM_FULL * sqrt(|o|) for a motor's output o
+#: (thrust grows with rpm squared; the output is the applied thrust over full scale, so a failed
+#: thruster reads 0 rpm).
+ESC_RPM_FULL = 3500.0
 #: SIM_THR_<axis>_FAIL codes: 0 none, then the fault kinds.
 FAULT_CODES = {0: None, 1: "failed", 2: "stuck", 3: "weakened"}
 
@@ -28,6 +38,9 @@ DEFAULT_RATES = {
     "SYS_STATUS": 1.0,
     "ESC_INFO": 1.0,
     "ESC_STATUS": 0.0,
+    "ESC_TELEMETRY_1_TO_4": 1.0,
+    "ESC_TELEMETRY_5_TO_8": 1.0,
+    "ESC_TELEMETRY_9_TO_12": 1.0,
     "SERVO_OUTPUT_RAW": 4.0,
     "GPS_GLOBAL_ORIGIN": 0.2,
     "GLOBAL_POSITION_INT": 2.0,
@@ -39,6 +52,9 @@ MSG_IDS = {
     "SYS_STATUS": mav.MAVLINK_MSG_ID_SYS_STATUS,
     "ESC_INFO": 290,
     "ESC_STATUS": 291,
+    "ESC_TELEMETRY_1_TO_4": mav.MAVLINK_MSG_ID_ESC_TELEMETRY_1_TO_4,
+    "ESC_TELEMETRY_5_TO_8": mav.MAVLINK_MSG_ID_ESC_TELEMETRY_5_TO_8,
+    "ESC_TELEMETRY_9_TO_12": mav.MAVLINK_MSG_ID_ESC_TELEMETRY_9_TO_12,
     "SERVO_OUTPUT_RAW": mav.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
     "GPS_GLOBAL_ORIGIN": mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
     "GLOBAL_POSITION_INT": mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
@@ -92,9 +108,10 @@ class SitlOptions:
     gcs_sysid: tuple[int, int] = (255, 255)
     rc_override_time_s: float = 3.0
     rates: dict[str, float] = field(default_factory=dict)
-    #: ESC_INFO / ESC_STATUS sent (SIM_ESC_REPORT); False: withheld, as a stock vehicle's PWM ESCs report
-    #: nothing (the companion then finds faults from the response, core/faults.py).
-    esc_reports: bool = True
+    #: SIM_ESC_REPORT: 1 (or True) ESC_INFO / ESC_STATUS; 0 (False) withheld, as a stock vehicle's PWM ESCs
+    #: report nothing (the companion then finds faults from the response, core/faults.py); 2
+    #: ESC_TELEMETRY_* instead, as ArduPilot sends them (ESC_REPORT_*).
+    esc_reports: int = ESC_REPORT_INFO
     origin: tuple[float, float, float] = (43.0900, 5.9200, 0.0)  # Toulon roadstead, sea level
     signing_key: bytes | None = field(default=None, repr=False)
     link_loss: float = 0.0

@@ -55,13 +55,13 @@ class SimParameters:
             specs.append(ParamSpec(f"SIM_THR_{name}_EFF", 1.0, 0.0, 1.0, False,
                                    f"{name} thruster efficiency from now: the share of its thrust it gives (0..1)",
                                    on_set=lambda v, a=axis: self._set_efficiency(a, v)))
-        specs.append(ParamSpec("SIM_ESC_REPORT", int(o.esc_reports), 0, 1, True,
-                               "ESC_INFO / ESC_STATUS sent: 1 yes, 0 withheld (a stock vehicle reports nothing)",
+        specs.append(ParamSpec("SIM_ESC_REPORT", int(o.esc_reports), 0, 2, True,
+                               "ESC reports: 1 ESC_INFO / ESC_STATUS, 0 none (a stock vehicle), 2 ESC_TELEMETRY_*",
                                on_set=self._set_esc_report))
         return specs
 
     def _set_esc_report(self, value: float) -> None:
-        self.opt.esc_reports = bool(int(value))
+        self.opt.esc_reports = int(value)
 
     def _set_efficiency(self, axis: int, value: float) -> None:
         """A degraded thruster (a fouled propeller, a weak ESC): ``value`` of its thrust from now on."""

@@ -9,15 +9,19 @@ import numpy as np
 
 from companion.core.angles import wrap_pi
 from companion.core.plan import Origin, ned_to_geodetic
+from companion.core.vehicle import ThrusterTable
 from companion.link import mavlink, thrust
 from companion.link.mavlink import mav
+from sitl.vehicle.options import ESC_RPM_FULL, ESC_TELEMETRY_STREAMS
 
 
 def stream_message(name: str, enc, t_us: int, x: np.ndarray, origin: tuple[float, float, float],
                    applied: np.ndarray, full_scale: np.ndarray, failure_flags: Callable[[], list[int]],
-                   esc_counter: int) -> mavlink.Message | None:
+                   esc_counter: int, motors: ThrusterTable | None = None) -> mavlink.Message | None:
     """The message of stream ``name`` at vehicle time ``t_us`` [us] for state ``x`` (8,); None for a name
-    that is no stream. ``applied``: the thrust applied last; ``esc_counter``: ESC_INFO's counter."""
+    that is no stream (or an ESC_TELEMETRY group without motors). ``applied``: the thrust applied last;
+    ``esc_counter``: ESC_INFO's counter (and ESC_TELEMETRY's count); ``motors``: the vehicle's motors
+    (one per axis when None)."""
     t_ms = (t_us // 1000) & 0xFFFFFFFF
     psi = float(wrap_pi(x[3]))
     if name == "ATTITUDE":
@@ -57,9 +61,44 @@ def stream_message(name: str, enc, t_us: int, x: np.ndarray, origin: tuple[float
         flags = failure_flags()
         online = sum(1 << i for i in range(4) if flags[i] != mavlink.ESC_FAILURE_GENERIC)
         msg = mavlink.esc_info(t_us, flags, online, esc_counter)
+    elif name in ESC_TELEMETRY_STREAMS:
+        return esc_telemetry(enc, ESC_TELEMETRY_STREAMS.index(name), applied, full_scale, esc_counter,
+                             motors if motors is not None else ThrusterTable.identity())
     elif name == "ESC_STATUS":
         n = thrust.normalise(applied, full_scale)
         msg = mavlink.esc_status(t_us, [int(3000 * v) for v in n])
     else:
         return None
     return msg
+
+
+def motor_rpm(applied: np.ndarray, full_scale, motors: ThrusterTable) -> dict[int, int]:
+    """ESC index -> rpm of each motor, signed by its output's direction (the SITL's rpm model,
+    options.ESC_RPM_FULL): its output is the applied axis thrust over full scale through the motor's
+    factors. The SITL's faults are per axis, so
+    with one motor per axis a failed thruster reads 0 rpm; with a vectored table an axis fault shows in
+    no motor's rpm."""
+    n = thrust.normalise(applied, full_scale)
+    out = motors.matrix @ np.asarray(n, dtype=float)
+    return {e: int(math.copysign(round(ESC_RPM_FULL * math.sqrt(min(abs(float(o)), 1.0))), o))
+            for e, o in zip(motors.esc, out, strict=True)}
+
+
+def esc_telemetry(enc, group: int, applied: np.ndarray, full_scale, count: int,
+                  motors: ThrusterTable) -> mavlink.Message | None:
+    """ESC_TELEMETRY_<4 group + 1>_TO_<4 group + 4> as ArduPilot fills it: per ESC temperature [degC],
+    voltage [cV], current [cA], total current [mAh], rpm (unsigned: no direction) and its packet count
+    (wraps at 65535); the slot of an ESC the vehicle does not have is zeros. None where the group has no
+    motor (ArduPilot sends only the groups with data)."""
+    rpm = motor_rpm(applied, full_scale, motors)
+    slots = range(4 * group, 4 * group + 4)
+    if not any(e in rpm for e in slots):
+        return None
+    have = [e in rpm for e in slots]
+    temperature = [25 if h else 0 for h in have]
+    voltage = [1600 if h else 0 for h in have]  # 16 V
+    current = [0] * 4
+    rpms = [min(abs(rpm.get(e, 0)), 0xFFFF) for e in slots]
+    counts = [(count & 0xFFFF) if h else 0 for h in have]
+    encode = (enc.esc_telemetry_1_to_4_encode, enc.esc_telemetry_5_to_8_encode, enc.esc_telemetry_9_to_12_encode)
+    return encode[group](temperature, voltage, current, current, rpms, counts)

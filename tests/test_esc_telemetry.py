@@ -1,0 +1,192 @@
+"""ESC telemetry as a source of thruster faults (issue 19, item 3): the SITL's SIM_ESC_REPORT 2 sends
+ESC_TELEMETRY_1_TO_4 as ArduPilot does, its CAN plant publishes esc.Status, and the companion process
+finds a failed sway thruster from the rpm over real loopback UDP (lockstep) and switches to the
+underactuated mode; over CAN the same reports reach core/escstate.py."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from companion.config import load_vehicle
+from companion.link import thrust
+from companion.link.mavlink import mav
+from companion.process import read_log, start_sitl, stop_process
+from sitl.vehicle.options import ESC_RPM_FULL
+from tests.sitl_helpers import Client, sitl_thread
+from tests.test_companion_sitl import companion_cmd, mission_file
+
+
+def test_sitl_sends_esc_telemetry_instead_of_esc_info():
+    with sitl_thread(speedup=1.0, esc_reports=2) as v:
+        c = Client(v.ep.address)
+        try:
+            c.wait("HEARTBEAT")
+            assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == mav.MAV_RESULT_ACCEPTED
+            ack = c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_ESC_TELEMETRY_1_TO_4, 2e5)
+            assert ack.result == mav.MAV_RESULT_ACCEPTED
+            demand = np.array([0.5, -0.3, 0.2, 0.0])
+            c.override(demand)
+            first = c.wait("ESC_TELEMETRY_1_TO_4", 3.0, lambda m: m.rpm[0] > 0)
+            assert first is not None
+            time.sleep(0.6)
+            c.override(demand)
+            later = c.wait("ESC_TELEMETRY_1_TO_4", 3.0)
+            assert later is not None
+            # rpm from each thruster's output (ESC_RPM_FULL sqrt|o|, unsigned as the field is), count rising
+            n = thrust.normalise(thrust.denormalise(demand, v.full_scale), v.full_scale)
+            want = [round(ESC_RPM_FULL * math.sqrt(abs(o))) for o in n]
+            assert list(later.rpm) == pytest.approx(want, abs=2)
+            assert all(b > a for a, b in zip(first.count, later.count, strict=True))
+            assert list(later.voltage) == [1600] * 4
+            # a failed sway thruster reads 0 rpm; no ESC_INFO at all in this mode
+            c.inbox.clear()
+            assert c.param_set("SIM_THR_Y_FAIL", 1).param_value == 1.0
+            c.override(demand)
+            failed = c.wait("ESC_TELEMETRY_1_TO_4", 3.0, lambda m: m.rpm[1] == 0)
+            assert failed is not None and failed.rpm[0] == pytest.approx(want[0], abs=2)
+            c.wait("HEARTBEAT", 1.5)
+            assert [m for m in c.inbox if m.get_type() in ("ESC_INFO", "ESC_STATUS")] == []
+            # SIM_ESC_REPORT 1: ESC_INFO again, ESC_TELEMETRY no more
+            assert c.param_set("SIM_ESC_REPORT", 1).param_value == 1.0
+            assert c.param_set("SIM_ESC_REPORT", 3).param_value == 1.0  # out of range: refused
+            assert c.wait("ESC_INFO", 3.0) is not None
+            c.inbox.clear()
+            c.wait("HEARTBEAT", 1.5)
+            assert [m for m in c.inbox if m.get_type() == "ESC_TELEMETRY_1_TO_4"] == []
+        finally:
+            c.close()
+
+
+def test_a_failed_sway_thruster_is_found_from_esc_telemetry(tmp_path):
+    """The companion against `sitl run --esc-telemetry` in lockstep: the sway thruster fails at t >= 8 s;
+    the rpm says so within about 2 s, the underactuated mode takes over, the mission completes."""
+    mission = mission_file(tmp_path, duration=40.0)
+    sitl, (_, port) = start_sitl(["--scenario", "disturbed", "--mission", str(mission), "--lockstep",
+                                  "--esc-telemetry"])
+    gcs = Client(("127.0.0.1", port))
+    comp = subprocess.Popen(companion_cmd(port, mission, tmp_path, "--lockstep"), stderr=subprocess.PIPE, text=True)
+    try:
+        odo = gcs.wait("ODOMETRY", 60.0, lambda m: m.time_usec >= 8_000_000)
+        assert odo is not None, "the mission did not get going"
+        assert gcs.param_set("SIM_THR_Y_FAIL", 1).param_value == 1.0
+        sim = gcs.wait("STATUSTEXT", 10.0, lambda m: m.text.startswith("SIM: Y thruster failed"), past=True)
+        assert sim is not None
+        t_fail = float(sim.text.split("t=")[1].rstrip("s"))
+        note = gcs.wait("STATUSTEXT", 60.0, lambda m: m.text.startswith("ESC 1 failed"), past=True)
+        assert note is not None and note.get_srcComponent() == 191
+        _, err = comp.communicate(timeout=180)
+        assert comp.returncode == 0, err[-2000:]
+        assert gcs.wait("ESC_TELEMETRY_1_TO_4", 0.1, past=True) is not None
+        assert [m for m in gcs.inbox if m.get_type() == "ESC_INFO"] == []
+    finally:
+        gcs.close()
+        stop_process(comp)
+        stop_process(sitl)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["completed"], summary.get("exit_reason")
+    esc = summary["esc_telemetry"]
+    [dec] = esc["decisions"]
+    assert (dec["esc"], dec["state"], dec["why"]) == (1, "failed", "not turning")
+    assert dec["eta"] == [1.0, 0.0, 1.0, 1.0] and esc["reporting"]
+    delay = dec["t"] - t_fail
+    print(f"ESC telemetry: sway failure at t={t_fail:.2f} s found at t={dec['t']:.2f} s ({delay:.2f} s)")
+    assert 0.0 < delay <= 2.0
+    assert "thrusters failed: Y: underactuated NMPC" in summary["events"]
+    assert dec["text"] in summary["events"]
+    # telemetry decided: the response detector stayed off (FLT_DETECT 2, auto) and decided nothing
+    assert "thruster_faults" not in summary
+    log = read_log(tmp_path / "ticks.csv")
+    t, tau_y = log.column("t"), log.column("tau_y")
+    assert np.all(tau_y[t > dec["t"] + 1.0] == 0.0)  # underactuated from the decision on
+    assert np.any(np.abs(tau_y[(t > 2.0) & (t < t_fail)]) > 0.0)
+
+
+def test_esc_status_over_can_reaches_the_escstate():
+    """The SITL's CAN plant publishes esc.Status per thruster; the companion's CAN output hears it and
+    hands it to the ESC telemetry (python-can's virtual bus, one process)."""
+    pytest.importorskip("dronecan")
+    pytest.importorskip("can")
+    from companion.core.escstate import EscState
+    from companion.core.vehicle import ThrusterTable
+    from companion.link.can import CanInput, CanOutput, CanSettings
+
+    channel = f"esc-{time.monotonic_ns()}"
+    params = load_vehicle()
+    plant = CanInput(CanSettings("virtual", channel, node_id=10, kind="raw"), params.thrust_map)
+    out = CanOutput(CanSettings("virtual", channel, node_id=100, kind="raw"), params.thrust_map)
+    state = EscState(ThrusterTable.identity())
+    got: list[tuple[int, float]] = []
+    clock = [0.0]
+
+    def on_status(esc: int, rpm: float) -> None:
+        got.append((esc, rpm))
+        state.report(clock[0], esc, rpm)
+
+    out.on_esc_status = on_status
+    try:
+        demand = np.array([0.4, 0.5, 0.0, -0.3])
+        decisions = []
+        for k in range(40):
+            clock[0] = 0.2 * k
+            state.command(clock[0], demand)
+            out.send(thrust.denormalise(demand, params.thrust_map))  # the companion's command (and its spin)
+            assert len(plant.poll(0.05)) >= 1  # the plant hears the command
+            rpm = {e: int(round(3000 * o)) for e, o in enumerate(demand)}
+            if clock[0] >= 4.0:
+                rpm[1] = 0  # the sway thruster stops
+            plant.publish_esc_status(rpm)
+            deadline = time.monotonic() + 1.0
+            while len(got) < 4 * (k + 1) and time.monotonic() < deadline:
+                out.node.spin(0.01)
+            decisions += state.update(clock[0])
+        assert len(got) == 4 * 40 and plant.esc_status_sent == 4 * 40
+        assert got[:4] == [(0, 1200.0), (1, 1500.0), (2, 0.0), (3, -900.0)]
+        assert [(d.esc, d.state) for d in decisions] == [(1, "failed")]
+        assert 4.0 + state.settings.confirm_s <= decisions[0].t <= 4.0 + state.settings.confirm_s + 0.4
+        assert state.failed_axes() == frozenset({1}) and state.reporting
+    finally:
+        out.close()
+        plant.close()
+
+
+def test_sitl_can_plant_publishes_esc_status_per_thruster():
+    """The SITL with a CAN bus publishes esc.Status (5 Hz of its clock) from its thrusters' outputs."""
+    pytest.importorskip("dronecan")
+    from companion.link.can import CanInput, CanOutput, CanSettings
+
+    channel = f"sitl-esc-{time.monotonic_ns()}"
+    params = load_vehicle()
+    plant_bus = CanInput(CanSettings("virtual", channel, node_id=10, kind="raw"), params.thrust_map)
+    listener = CanOutput(CanSettings("virtual", channel, node_id=100, kind="raw"), params.thrust_map)
+    got: list[tuple[int, float]] = []
+    lock = threading.Lock()
+    listener.on_esc_status = lambda e, r: (lock.acquire(), got.append((e, r)), lock.release())
+    try:
+        with sitl_thread(speedup=1.0, can=plant_bus) as v:
+            c = Client(v.ep.address)
+            try:
+                c.wait("HEARTBEAT")
+                assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == mav.MAV_RESULT_ACCEPTED
+                end = time.monotonic() + 2.0
+                while time.monotonic() < end:
+                    listener.send(thrust.denormalise(np.array([0.0, 0.64, 0.0, 0.0]), params.thrust_map))
+                    listener.node.spin(0.05)
+                with lock:
+                    seen = list(got)
+            finally:
+                c.close()
+    finally:
+        listener.close()
+    assert {e for e, _ in seen} == {0, 1, 2, 3}
+    sway = [r for e, r in seen if e == 1]
+    assert sway[-1] == pytest.approx(ESC_RPM_FULL * math.sqrt(0.64), abs=2)
+    assert all(r == 0 for e, r in seen[-4:] if e != 1)
+    # about 5 per second of the vehicle's clock (speedup 1), each ESC its own message
+    assert 4 * 5 <= len(seen) <= 4 * 20
