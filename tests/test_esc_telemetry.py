@@ -156,6 +156,46 @@ def test_esc_status_over_can_reaches_the_escstate():
         plant.close()
 
 
+def test_companion_over_can_finds_a_failed_sway_thruster_from_esc_status(tmp_path):
+    """End to end on the virtual bus (two threads): thrust out as esc.RawCommand, the SITL's CAN plant
+    publishes esc.Status per thruster (its MAVLink ESC reports off), the sway thruster fails at t = 8 s
+    in the paper's disturbance (without one the sway thruster idles under 10 %: nothing to tell);
+    the companion's CAN output hears it, core/escstate decides, the underactuated mode takes over."""
+    pytest.importorskip("dronecan")
+    from companion.config import load_controller, load_mission
+    from companion.core.autopilot import Autopilot
+    from companion.link.can import CanInput, CanSettings
+    from companion.runtime import Companion, CompanionConfig
+    from companion.sim import load_dt_model
+
+    params = load_vehicle()
+    scenario = tmp_path / "sway-at-8.toml"
+    scenario.write_text('name = "sway-at-8"\n[disturbance]\nkind = "paper"\nseed = 7\n'
+                        '[[faults]]\naxis = "Y"\nkind = "failed"\nstart_s = 8.0\n')
+    channel = f"esc-e2e-{time.monotonic_ns()}"
+    can_in = CanInput(CanSettings("virtual", channel, node_id=10, kind="raw"), params.thrust_map)
+    mission = load_mission(mission_file(tmp_path, duration=24.0))
+    with sitl_thread(str(scenario), lockstep=True, initial=np.r_[mission.start_position, 0, 0, 0, 0, 0],
+                     can=can_in, esc_reports=0) as v:
+        model = load_dt_model("nn1", params)
+        ctrl = load_controller("nn1")
+        ap = Autopilot(model, params, ctrl.nmpc, mission, ctrl.observer_gain, ctrl.observer_bound)
+        cfg = CompanionConfig(vehicle_address=v.ep.address, transport="can_raw", lockstep=True,
+                              can=CanSettings("virtual", channel, node_id=100, kind="raw"))
+        comp = Companion(cfg, ap, params.thrust_map)
+        result = {}
+        th = threading.Thread(target=lambda: result.setdefault("ok", comp.run(start=True, max_wall_s=120)))
+        th.start()
+        th.join(timeout=150)
+        assert not th.is_alive()
+    assert result["ok"]
+    assert comp.output.out.esc_status_received > 0 and not comp.link.esc_reporting  # no ESC_INFO came
+    [dec] = comp.esc.decisions
+    assert (dec.esc, dec.state) == (1, "failed") and 8.0 < dec.t <= 10.0
+    assert ap.failed_axes == {1}
+    assert any(e["text"] == "thrusters failed: Y: underactuated NMPC" for e in comp.events)
+
+
 def test_sitl_can_plant_publishes_esc_status_per_thruster():
     """The SITL with a CAN bus publishes esc.Status (5 Hz of its clock) from its thrusters' outputs."""
     pytest.importorskip("dronecan")

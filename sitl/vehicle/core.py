@@ -25,7 +25,6 @@ from sitl.vehicle.commands import Commands
 from sitl.vehicle.options import (
     DEFAULT_RATES,
     ESC_REPORT_INFO,
-    ESC_REPORT_NONE,
     ESC_REPORT_TELEMETRY,
     ESC_STREAMS,
     ESC_TELEMETRY_STREAMS,
@@ -200,9 +199,8 @@ class SitlVehicle(SimParameters, Commands):
             # Next sample on the stream's grid (the clock may have jumped past several).
             self.next_us[name] = (self.t_us // iv + 1) * iv
             sent_trigger |= name == trig
-        if self.can is not None and int(self.opt.esc_reports) != ESC_REPORT_NONE \
-                and self.t_us >= self._next_can_esc_us and hasattr(self.can, "publish_esc_status"):
-            # The CAN bus's ESCs publish esc.Status each (SIM_ESC_REPORT 0 withholds them too).
+        if self.can is not None and self.t_us >= self._next_can_esc_us and hasattr(self.can, "publish_esc_status"):
+            # The CAN bus's ESCs publish esc.Status each, as DroneCAN ESCs do (SIM_ESC_REPORT is MAVLink's).
             self._next_can_esc_us = (self.t_us // CAN_ESC_STATUS_US + 1) * CAN_ESC_STATUS_US
             self.can.publish_esc_status(motor_rpm(self._applied, self.full_scale, self.params.motor_table))
         flags = self.failure_flags()
