@@ -230,3 +230,71 @@ def test_sitl_can_plant_publishes_esc_status_per_thruster():
     assert all(r == 0 for e, r in seen[-4:] if e != 1)
     # about 5 per second of the vehicle's clock (speedup 1), each ESC its own message
     assert 4 * 5 <= len(seen) <= 4 * 20
+
+
+def test_ardusub_sitl_and_esc_telemetry(tmp_path):
+    """ArduSub's own SITL with SIM_ESC_TELEM 1, read by the companion's vehicle link as the companion asks
+    (ESC_TELEMETRY_1_TO_4 and 5_TO_8 for ardusub-sitl.toml's six motors), armed in MANUAL and driven for
+    6 s. Measured (ArduSub V4.7.0-dev, --model vectored): 1_TO_4 ACCEPTED, 5_TO_8 DENIED, and no
+    ESC_TELEMETRY at all (its Submarine model sets no motor rpm for AP_ESC_Telem_SITL to report;
+    docs/controller.md). Should it ever send them, every motor must read healthy (no false report)."""
+    from companion.app.config import CompanionConfig, GcsConfig
+    from companion.app.vehicle import VehicleLink
+    from companion.config import resolve_vehicle
+    from companion.core.escstate import EscState
+    from companion.runtime import Counters
+    from tests.ardusub_rig import ArduSubRig, require_ardusub
+
+    require_ardusub()
+    table = load_vehicle(resolve_vehicle("ardusub-sitl")).motor_table
+    notes: list[str] = []
+
+    class Texts:
+        def statustext(self, text: str, severity: int = 0) -> None:
+            notes.append(text)
+
+        def note(self, text: str) -> None:
+            notes.append(text)
+
+    with ArduSubRig(workdir=tmp_path / "ardusub", extra_params={"SIM_ESC_TELEM": 1}) as rig:
+        stop = threading.Event()
+        ep = rig.companion_endpoint()
+        cfg = CompanionConfig(vehicle_address=rig.companion_address, gcs=GcsConfig(enabled=False))
+        link = VehicleLink(cfg, ep, Counters(), Texts(), 0.25, stop, want_origin=False)
+        link.esc_indices = table.esc
+        reader = threading.Thread(target=link.reader, daemon=True)
+        reader.start()
+        gcs = rig.gcs_connection()
+        try:
+            ep.send(ep.encoder.heartbeat_encode(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0, 4))
+            assert link.wait_for_vehicle(10.0)
+            link.request_streams()
+            answers = dict(link.stream_answers)
+            assert answers["ESC_TELEMETRY_1_TO_4"] == mav.MAV_RESULT_ACCEPTED
+            assert answers["ESC_TELEMETRY_5_TO_8"] == mav.MAV_RESULT_DENIED  # DENIED is no error
+            assert answers["ESC_INFO"] == mav.MAV_RESULT_DENIED
+            assert "ESC_TELEMETRY_9_TO_12" not in answers  # no motor there: not asked
+            assert link.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 19) == \
+                mav.MAV_RESULT_ACCEPTED
+            gcs.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+            end = time.monotonic() + 6.0
+            while time.monotonic() < end:
+                gcs.mav.manual_control_send(1, 600, 300, 500, 200, 0)  # surge, sway, heave neutral, yaw
+                time.sleep(0.05)
+            assert link.vehicle_armed or link.heartbeat_says_armed, "ArduSub did not arm"
+            gcs.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196, 0, 0, 0, 0, 0)
+            reports = link.take_esc_reports()
+        finally:
+            stop.set()
+            reader.join(timeout=2.0)
+            gcs.close()
+            ep.close()
+    state = EscState(table)
+    for t, esc, rpm, count in reports:
+        state.report(t, esc, rpm, count)
+    assert state.update(max((r[0] for r in reports), default=0.0)) == [] and state.decisions == []
+    print(f"ArduSub with SIM_ESC_TELEM 1: {len(reports)} ESC telemetry reports in 6 s armed")
+    if reports:  # it sends them now: every motor has telemetry and none is reported failed
+        assert state.reporting and state.failed_axes() == frozenset()
+    else:
+        assert not state.seen
