@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.config import CONFIG_DIR, load_vehicle, read_toml
+from companion.core.mixer import MixedThrustMap
 from companion.core.schema import ConfigError
 from companion.core.thrustmap import TableError, ThrustMap, check_table
 from companion.core.vehicle import VehicleParams
@@ -105,15 +106,18 @@ def test_shipped_tables_reach_the_limits_and_every_encoding_makes_the_force(name
     assert not m.is_linear and np.all(m.forward >= p.thrust_limit_array) and np.all(m.reverse >= p.thrust_limit_array)
     rng = np.random.default_rng(3)
     lim = p.thrust_limit_array
+    # a mixer (ardusub-sitl's): the thrusters it leaves inside their deadzone lose at most this
+    loss = m.mixer.deadzone_loss if isinstance(m, MixedThrustMap) else 0.0
     for tau in rng.uniform(-lim, lim, size=(200, 4)):
         for enc in thrust.ENCODING_TABLE:
             back = thrust.round_trip(tau, enc, m)
             # within one quantisation step of the steepest segment (the deadband's edge may be steeper)
-            assert np.all(np.abs(back - tau) <= thrust.encoding_by_name(enc).step(m) + 1e-9), (enc, tau, back)
+            assert np.all(np.abs(back - tau) <= thrust.encoding_by_name(enc).step(m) + loss + 1e-9), (enc, tau, back)
     # an encoder that took the map as linear (by the same full scale) would make another force
     tau = 0.3 * lim
     made = m.force(thrust.normalise(tau, p.full_scale_array))
-    assert np.all(np.abs(made - tau) > 2 * thrust.encoding_by_name("rc_override").step(m))
+    tables = ThrustMap(m.full_scale, m.tables)  # one step of the curves (a mixer's step is all inputs at once)
+    assert np.all(np.abs(made - tau) > 2 * thrust.encoding_by_name("rc_override").step(tables))
 
 
 class _Capture:

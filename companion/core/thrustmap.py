@@ -159,8 +159,11 @@ class ThrustMap:
                     out[i] = c.force(float(n[i]))
         return out
 
-    def demand(self, tau: np.ndarray) -> np.ndarray:
-        """Force (4,) -> the demand (4,) in [-1, 1] that makes it (the inverse; see the module's notes)."""
+    def demand(self, tau: np.ndarray, bound: float = 1.0) -> np.ndarray:
+        """Force (4,) -> the demand (4,) in [-1, 1] that makes it (the inverse; see the module's notes).
+
+        ``bound`` (in (0, 1]): the largest demand that may be given (ArduSub's joystick gain over
+        MANUAL_CONTROL); each axis is its own here, so that is the inverse clipped to +-bound."""
         tau = np.asarray(tau, dtype=float)
         tau = np.where(np.isfinite(tau), tau, 0.0)
         out = np.clip(tau / self._fs, -1.0, 1.0)  # type: ignore[attr-defined]
@@ -168,7 +171,7 @@ class ThrustMap:
             for i, c in enumerate(self._curves):  # type: ignore[attr-defined]
                 if c is not None:
                     out[i] = c.demand(float(tau[i]))
-        return out
+        return out if bound >= 1.0 else np.clip(out, -bound, bound)
 
     @property
     def forward(self) -> np.ndarray:

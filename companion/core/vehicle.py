@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.core.mixer import MixedThrustMap, Mixer, MixerError
 from companion.core.schema import ConfigError, Section
 from companion.core.thrustmap import AxisTable, TableError, ThrustMap, check_table
 
@@ -104,6 +105,9 @@ class VehicleParams:
     # it in, the shipped bluerov2-heavy and ardusub-sitl models (config/models/*/nn1.json, whose
     # meta.vehicle fingerprints are checked on loading) would no longer load for their own vehicles.
     thrusters: ThrusterTable | None = field(default=None, metadata={"fingerprint": False})
+    # Left out of the fingerprint for the same reason: the mixer says how the pilot inputs become the
+    # axis forces (the encoders' inverse, the SITL's decoder), not how the body moves under them.
+    mixer: Mixer | None = field(default=None, metadata={"fingerprint": False})
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], source: str = "<vehicle>") -> VehicleParams:
@@ -142,9 +146,15 @@ class VehicleParams:
                 table = _tables(command.section("table"), thrusts)
             command.done()
         thrusters = _thrusters(root.section("thrusters")) if root.has("thrusters") else None
+        mixer = None
+        if root.has("mixer"):
+            if thrusters is None:
+                raise root.error("mixer", "needs the motors' factors: add a [thrusters] table "
+                                          "(per ESC index its factors on x, y, z, n)")
+            mixer = _mixer(root.section("mixer"), thrusters, thrusts)
         root.done()
         return cls(masses, linear, quadratic, weight, buoyancy, speeds, thrusts, full_scale,  # type: ignore[arg-type]
-                   table, thrusters)
+                   table, thrusters, mixer)
 
     def fingerprint(self) -> str:
         """sha256 (hex) over every field of this object, canonically: what a model trained on this vehicle
@@ -197,8 +207,10 @@ class VehicleParams:
     @cached_property
     def thrust_map(self) -> ThrustMap:
         """The command <-> force map of every axis (what the encoders and the SITL's decoder use)."""
-        return ThrustMap(tuple(float(v) for v in self.full_scale_array),  # type: ignore[arg-type]
-                         self.thrust_table or (None,) * 4)
+        fs = tuple(float(v) for v in self.full_scale_array)
+        if self.mixer is not None:
+            return MixedThrustMap(fs, self.thrust_table or (None,) * 4, self.mixer)  # type: ignore[arg-type]
+        return ThrustMap(fs, self.thrust_table or (None,) * 4)  # type: ignore[arg-type]
 
 
 #: Axis keys of ``[command.table.<axis>]``, in the order X, Y, Z, N.
@@ -263,6 +275,27 @@ def _thrusters(section: Section) -> ThrusterTable:
         if not np.any(matrix[:, j]):
             raise ConfigError(section.source, section.prefix, f"no motor drives axis {axis} (every factor {j} is 0)")
     return ThrusterTable(tuple(i for i, _ in rows), tuple(f for _, f in rows))  # type: ignore[arg-type]
+
+
+def _mixer(section: Section, thrusters: ThrusterTable, limits: tuple[float, ...]) -> Mixer:
+    """``[mixer]``: ArduSub's mixer and the per-thruster o|o| curve over the ``[thrusters]`` factors
+    (:mod:`companion.core.mixer`). It must reach every axis's thrust limit with a pure demand."""
+    frame = section.string("frame", choices=("vectored",))
+    thrust = section.number("thrust", positive=True)
+    yaw_arm = section.number("yaw_arm", positive=True)
+    deadzone = section.number("deadzone", 0.0, nonnegative=True, maximum=0.5)
+    fv_coupling = section.number("fv_coupling", 1.0, nonnegative=True)
+    try:
+        mixer = Mixer(thrusters.esc, thrusters.factors, thrust, yaw_arm, deadzone, fv_coupling, frame)
+    except MixerError as exc:
+        raise section.error(exc.field, str(exc)) from None
+    full = mixer.full_scale
+    for axis, limit, reach in zip(TABLE_AXES, limits, full, strict=True):
+        if reach < limit:
+            raise section.error("thrust", f"a pure {axis} demand reaches {reach:g}, short of "
+                                          f"limits.thrust.{axis} = {limit:g}")
+    section.done()
+    return mixer
 
 
 def _plain(value: Any) -> Any:

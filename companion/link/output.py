@@ -117,7 +117,7 @@ class ManualControlOutput:
 
     def _wire(self, tau: np.ndarray) -> np.ndarray:
         """The fields' demand (before ArduSub's gain) for the force ``tau``, saturated."""
-        return np.clip(thrust.normalise(tau, self.full_scale) / self.gain, -1.0, 1.0)
+        return np.clip(thrust.normalise(tau, self.full_scale, self.gain) / self.gain, -1.0, 1.0)
 
     def send(self, tau: np.ndarray) -> None:
         w = self._wire(tau)

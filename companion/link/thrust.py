@@ -52,14 +52,16 @@ def scale_of(full_scale) -> Scale:
     return full_scale if isinstance(full_scale, ThrustMap) else np.asarray(full_scale, dtype=float)
 
 
-def normalise(tau: np.ndarray, full_scale: Scale) -> np.ndarray:
-    """Force [N, N, N, N m] -> demand in [-1, 1]; non-finite entries become 0 (neutral). With a
-    ThrustMap: its inverse (the demand whose force is ``tau``, full scale where beyond reach)."""
+def normalise(tau: np.ndarray, full_scale: Scale, bound: float = 1.0) -> np.ndarray:
+    """Force [N, N, N, N m] -> demand in [-bound, bound] (``bound`` 1, or ArduSub's joystick gain where
+    MANUAL_CONTROL carries it); non-finite entries become 0 (neutral). With a ThrustMap: its inverse (the
+    demand whose force is ``tau``, the nearest reachable where beyond reach); with a mixer
+    (:class:`companion.core.mixer.MixedThrustMap`) the four axes are solved together."""
     if isinstance(full_scale, ThrustMap):
-        return full_scale.demand(tau)
+        return full_scale.demand(tau, bound)
     tau = np.asarray(tau, dtype=float)
     n = np.where(np.isfinite(tau), tau, 0.0) / np.asarray(full_scale, dtype=float)
-    return np.clip(n, -1.0, 1.0)
+    return np.clip(n, -bound, bound)
 
 
 def denormalise(n: np.ndarray, full_scale: Scale) -> np.ndarray:
