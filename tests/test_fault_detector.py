@@ -26,10 +26,11 @@ BOUND = np.array([40.0, 14.0, 51.5, 15.0])
 
 
 def _feed(det: ThrusterFaultDetector, eta: np.ndarray, seconds: float, t0: float = 0.0, seed: int = 0,
-          u_scale: float = 0.2, closed_loop: bool = False):
+          u_scale: float = 0.2, closed_loop: bool = False, dithered: bool = False):
     """Feed ``seconds`` of steps where the axes deliver ``eta`` of a wandering command, against a slow
     sinusoidal disturbance with held Gaussian noise (the §4.3.2 shape, other phases and seed).
-    ``closed_loop``: the command also cancels last step's disturbance (as the controller's d_hat does)."""
+    ``closed_loop``: the command also cancels last step's disturbance (as the controller's d_hat does).
+    ``dithered``: the detector's dither is added to the command and told to it (as the autopilot does)."""
     rng = np.random.default_rng(seed)
     decisions = []
     T = det.T
@@ -42,8 +43,11 @@ def _feed(det: ThrusterFaultDetector, eta: np.ndarray, seconds: float, t0: float
         u_walk = 0.8 * u_walk + u_scale * LIMIT * 0.3 * rng.standard_normal(4)
         u = u_walk - (d_prev if closed_loop else 0.0)
         u = np.clip(u, -LIMIT, LIMIT)
+        p = det.dither() if dithered else None
+        if p is not None:
+            u = u + p
         a = eta * u + d
-        decisions += det.update(t, u, a)
+        decisions += det.update(t, u, a, p)
         d_prev = d
     return decisions
 
@@ -211,8 +215,8 @@ def _reference_fit(rows: np.ndarray, s: DetectorSettings, limit: np.ndarray, iv:
 def test_the_fits_from_sums_equal_the_fit_by_projection(dither):
     """The detector's fits (long window, several segments, one dropped after a gap in the ticks; the
     short window; with and without a dither on some axes) equal the same regression done directly."""
-    s = DetectorSettings(window_s=60.0, fail_window_s=25.0, dither=dither)
-    T = 2.5  # the long fit every tick (LONG_EVERY_S / T = 1), so that every tick's is compared
+    T = 2.5  # the long fit every tick, so that every tick's is compared
+    s = DetectorSettings(window_s=60.0, fail_window_s=25.0, dither=dither, long_every_s=T)
     det = ThrusterFaultDetector(s, LIMIT, BOUND, T)
     rng = np.random.default_rng(77)
     rows, t, compared = [], 1000.0, 0
@@ -267,3 +271,25 @@ def test_a_doublet_dither_gives_no_net_impulse_and_is_still_the_instrument():
         det.update(t, u, u + d, p)
     assert all(abs(f.eta - 1.0) < 0.2 for f in det.fits)
     assert det.state == [HEALTHY] * 4
+
+
+@pytest.mark.parametrize("dither", [(0.0, 0.0, 0.0, 0.0), (2.0, 3.0, 2.0, 1.0)])
+def test_fitting_every_other_tick_decides_as_fitting_every_tick_within_one_tick(dither):
+    """NN-2's step (0.25 s) with the fits every 0.5 s (the default) against every tick: the same decisions,
+    each within one tick (the confirmation spans confirm_s of fits, the last one's time counted), with
+    and without a dither."""
+    eta = np.ones(4)
+    eta[1] = 0.0
+    got = {}
+    for every in (0.0, 0.5):
+        det = ThrusterFaultDetector(DetectorSettings(dither=dither, fit_every_s=every), LIMIT, BOUND, 0.25)
+        assert det.fit_every == (1 if every == 0.0 else 2)
+        assert det.n_confirm * det.fit_every * det.T == pytest.approx(det.settings.confirm_s)
+        on = any(dither)
+        got[every] = (_feed(det, np.ones(4), 60.0, seed=5, dithered=on)
+                      + _feed(det, eta, 60.0, t0=60.0, seed=6, u_scale=1.0, dithered=on))
+    every_tick, every_other = got[0.0], got[0.5]
+    assert [d.axis for d in every_tick if d.state == FAILED] == [1]
+    assert [(d.axis, d.state) for d in every_other] == [(d.axis, d.state) for d in every_tick]
+    for a, b in zip(every_tick, every_other):
+        assert abs(b.t - a.t) <= 0.25 + 1e-9, (a, b)

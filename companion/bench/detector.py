@@ -150,37 +150,75 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 def cost(models: tuple[str, ...] = MODELS, repeat: int = 3, phases: int = 1) -> dict[str, Any]:
     """The detector's cost per tick: the paper mission's first ``phases`` (disturbed, no fault) flown
-    with and without it, alternating, ``repeat`` times each; the median of each flight's median tick
-    (the autopilot's whole tick: the detector's update is inside it) and the detector's own update
-    time (its median and its minimum over the flights' ticks that fitted), both in ms."""
+    with and without it, alternating, ``repeat`` times each. Two measures, in ms:
+
+    - wall: the median of each flight's median tick (the autopilot's whole tick: the detector's
+      update is inside it), and the detector's own update (its median and minimum over the ticks that
+      fitted);
+    - CPU (``time.thread_time``, which a busy machine's other processes do not inflate): the
+      autopilot's tick and the detector's work (its update and its dither) summed over each flight and
+      divided by its ticks, so that every tick counts, the ones with the long fit or the window's
+      shift included; the share is the detector's against the tick's without it (the median flight)."""
     import statistics
     import time
 
+    from companion.core import autopilot as core_autopilot
     from companion.core import faults as core_faults
     from companion.sim import simulate
 
     out: dict[str, Any] = {}
     for model in models:
         with_d, without, upd = [], [], []
+        cpu_tick = {False: [], True: []}
+        cpu_det: list[float] = []
         orig = core_faults.ThrusterFaultDetector.update
+        orig_dither = core_faults.ThrusterFaultDetector.dither
+        orig_tick = core_autopilot.Autopilot.tick
+        acc = {"tick": 0.0, "ticks": 0, "det": 0.0}
 
-        def timed(self, *a, _orig=orig, _upd=upd, **k):
+        def timed(self, *a, _orig=orig, _upd=upd, acc=acc, **k):
+            c0 = time.thread_time()
             t0 = time.perf_counter()
             r = _orig(self, *a, **k)
+            t1 = time.perf_counter()
+            acc["det"] += time.thread_time() - c0
             if a[1] is not None and self._n >= self.settings.min_samples:  # a tick that fitted
-                _upd.append(1e3 * (time.perf_counter() - t0))
+                _upd.append(1e3 * (t1 - t0))
+            return r
+
+        def timed_dither(self, *a, _orig=orig_dither, acc=acc, **k):
+            c0 = time.thread_time()
+            r = _orig(self, *a, **k)
+            acc["det"] += time.thread_time() - c0
+            return r
+
+        def timed_tick(self, *a, _orig=orig_tick, acc=acc, **k):
+            c0 = time.thread_time()
+            r = _orig(self, *a, **k)
+            acc["tick"] += time.thread_time() - c0
+            acc["ticks"] += 1
             return r
 
         for _ in range(repeat):
             for det in (False, True):
+                acc.update(tick=0.0, ticks=0, det=0.0)
                 core_faults.ThrusterFaultDetector.update = timed if det else orig
+                core_faults.ThrusterFaultDetector.dither = timed_dither if det else orig_dither
+                core_autopilot.Autopilot.tick = timed_tick
                 try:
                     s, _ = simulate(model, "disturbed", "paper", phases=phases, fault_reports=False,
                                     detector=det or None)
                 finally:
                     core_faults.ThrusterFaultDetector.update = orig
+                    core_faults.ThrusterFaultDetector.dither = orig_dither
+                    core_autopilot.Autopilot.tick = orig_tick
                 (with_d if det else without).append(s["tick_ms"]["median"])
+                n = max(acc["ticks"], 1)
+                cpu_tick[det].append(1e3 * acc["tick"] / n)
+                if det:
+                    cpu_det.append(1e3 * acc["det"] / n)
         a, b = statistics.median(with_d), statistics.median(without)
+        tick_cpu = statistics.median(cpu_tick[False])
         out[model] = dict(tick_ms_with=round(a, 3), tick_ms_without=round(b, 3),
                           detector_update_ms=round(statistics.median(upd), 4),
                           update_share_of_tick=round(statistics.median(upd) / b, 4),
@@ -188,7 +226,12 @@ def cost(models: tuple[str, ...] = MODELS, repeat: int = 3, phases: int = 1) -> 
                           # the fastest flight's median tick without the detector.
                           detector_update_ms_min=round(min(upd), 4),
                           update_share_of_tick_min=round(min(upd) / min(without), 4),
-                          flights=repeat, tick_ms_with_all=with_d, tick_ms_without_all=without)
+                          cpu_tick_ms_per_tick_without=round(tick_cpu, 4),
+                          cpu_tick_ms_per_tick_with=round(statistics.median(cpu_tick[True]), 4),
+                          cpu_detector_ms_per_tick=round(statistics.median(cpu_det), 4),
+                          cpu_share_of_tick=round(statistics.median(cpu_det) / tick_cpu, 4),
+                          flights=repeat, tick_ms_with_all=with_d, tick_ms_without_all=without,
+                          cpu_detector_ms_per_tick_all=[round(x, 4) for x in cpu_det])
     return out
 
 

@@ -46,6 +46,7 @@ decisions.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 
@@ -53,11 +54,23 @@ import numpy as np
 
 AXIS_NAMES = ("X", "Y", "Z", "N")
 HEALTHY, DEGRADED, FAILED = "healthy", "degraded", "failed"
-# The fit's columns: u 0-3, a 4-7, the dither p 8-11; the Gram matrix's entries taken (uu aa ua pp pu pa).
-_GI = np.r_[0:4, 4:8, 0:4, 8:12, 8:12, 8:12].reshape(6, 4)
-_GJ = np.r_[0:4, 4:8, 4:8, 8:12, 0:4, 4:8].reshape(6, 4)
-#: The long window's fit is made this often [s] (its decisions are confirmed over seconds anyway).
+_NPROD = 3 + 12 * 4  # a row's products: 1, t, t^2, then per axis (u, a, p, tu, ta, tp, uu, aa, ua, pp, pu, pa)
+_ZERO4 = [0.0, 0.0, 0.0, 0.0]
+
+
+def _products(t: float, u, a, p) -> list[float]:
+    """The row's products that the fits' running sums add up (_NPROD of them)."""
+    out = [1.0, t, t * t]
+    for ui, ai, pi in zip(u, a, p):
+        out += (ui, ai, pi, t * ui, t * ai, t * pi, ui * ui, ai * ai, ui * ai, pi * pi, pi * ui, pi * ai)
+    return out
+
+#: The long window's fit is made at least this often [s] (its decisions are confirmed over seconds anyway);
+#: by default every window_s / 15 (the window moves by a fifteenth of itself between fits), at most this.
 LONG_EVERY_S = 2.0
+#: The window's times are taken from t0; once its oldest row is this far from t0 [s], t0 moves to it and
+#: the running sums are made afresh (their t^2 terms, and their rounding, grow with t - t0).
+REBASE_S = 120.0
 #: Pins (a parameter): follow the detector, hold the axis failed, or ignore the detector (healthy).
 PIN_AUTO, PIN_FAILED, PIN_HEALTHY = 0, 1, 2
 #: The dither's sequences (DetectorSettings.dither_sequence).
@@ -78,6 +91,8 @@ class DetectorSettings:
     min_excitation: the command's detrended spread needed to test an axis, a share of its limit.
     min_samples: the fewest samples in a window to fit.
     fail_window_s: the shorter window of the failure test [s].
+    long_every_s: the long window's fit is made this often [s]; 0: window_s / 15, at least LONG_EVERY_S.
+    fit_every_s: the short window's fit (and the decisions) this often [s]; at least every tick.
     """
 
     window_s: float = 20.0
@@ -91,6 +106,8 @@ class DetectorSettings:
     min_excitation: float = 0.04
     min_samples: int = 6
     fail_window_s: float = 8.0
+    long_every_s: float = 0.0
+    fit_every_s: float = 0.5
     #: A known pseudo-random +-dither added to each axis's command [N, N, N, N m] (0: none). With it the
     #: fit is an instrumental-variable one on the dither (module docstring); without, ordinary least squares.
     dither: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
@@ -108,6 +125,10 @@ class DetectorSettings:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if not (math.isfinite(self.fit_every_s) and self.fit_every_s >= 0.0):
+            raise ValueError(f"fit_every_s must be >= 0 (0: every tick), got {self.fit_every_s!r}")
+        if not (math.isfinite(self.long_every_s) and self.long_every_s >= 0.0):
+            raise ValueError(f"long_every_s must be >= 0 (0: window_s / 15), got {self.long_every_s!r}")
         if not (math.isfinite(self.confirm_s) and self.confirm_s >= 0.0):
             raise ValueError(f"confirm_s must be >= 0, got {self.confirm_s!r}")
         if len(self.dither) != 4 or not all(math.isfinite(v) and v >= 0.0 for v in self.dither):
@@ -170,19 +191,26 @@ class ThrusterFaultDetector:
         self.bound = np.asarray(bound, dtype=float)
         self.T = float(T)
         self.n_window = max(settings.min_samples, int(round(settings.window_s / self.T)))
-        self.n_confirm = max(1, int(math.ceil(settings.confirm_s / self.T - 1e-9)))
-        # The window: rows (1, t - t0, u[4], a[4], p[4]) in a buffer twice its length, so that the last n
-        # rows are always one contiguous view (shifted down once the buffer is full, t0 moved to its
-        # first row's time then); a fit's sums are the Gram matrix of these rows (see _fit), kept as
-        # running sums: _P[i] is the sum of the outer products of rows 0 .. i-1.
-        self._buf = np.zeros((2 * self.n_window, 14))
-        self._buf[:, 0] = 1.0
-        self._P = np.zeros((2 * self.n_window + 1, 14, 14))
+        # The fits are made every fit_every ticks (the rows are taken every tick); decisions are
+        # counted in fits.
+        self.fit_every = max(1, int(round(settings.fit_every_s / self.T)))
+        self.n_confirm = max(1, int(math.ceil(settings.confirm_s / (self.T * self.fit_every) - 1e-9)))
+        # The window: rows (t - t0, u[4], a[4], p[4]) in a list at most twice its length (shifted down
+        # once full, t0 moved to its first kept row's time then); a fit's sums are the inner products of
+        # the columns (1, t, u, a, p) that it needs (see _gram), kept as running sums: _P[i] is the sum
+        # over rows 0 .. i-1 of the row's products (_products). The products and the fits are in plain
+        # floats (a few dozen multiplications a tick, where numpy's per-call cost on 14 x 14 arrays was
+        # most of the tick's); the sums are one contiguous array (boxed floats scattered over memory
+        # missed the cache after each solve).
+        self._rows: list[tuple[float, ...]] = []
+        self._P = np.zeros((2 * self.n_window + 1, _NPROD))
         self._t0 = 0.0
         self._end = 0
         self._n = 0
         self._tick = 0
-        self.long_every = max(1, int(round(LONG_EVERY_S / self.T)))
+        self._fits = 0
+        long_s = settings.long_every_s or max(LONG_EVERY_S, settings.window_s / 15.0)
+        self.long_every = max(1, int(round(long_s / (self.T * self.fit_every))))  # in fits
         self._long: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.dither_amplitude = np.asarray(settings.dither, dtype=float)
         self._iv = self.dither_amplitude > 0.0
@@ -203,11 +231,12 @@ class ThrusterFaultDetector:
         self.n_lapse = max(1, self.n_confirm // 4)
         self._votes = [("", 0)] * 4  # (candidate state, consecutive ticks)
         self.decisions: list[FaultDecision] = []  # every decision so far (the run summary's)
-        # The short window's length at the last update (its rows are the buffer's last ones until the
-        # next), or its (U, A) as copied at a forget.
-        self._recent_k = 0
-        self._recent: tuple[np.ndarray, np.ndarray] | None = None
+        # The short window's raw sums and length at the last fit (kept over a forget): the disturbance
+        # under a decision is their mean (_decide).
+        self._recent: tuple[list[float], int] | None = None
+        self._signs: list[np.ndarray] = []  # a batch of the dither's next values (see dither)
         self._iv_any = bool(self._iv.any())
+        self._iv_list = self._iv.tolist()
         self._axis_consts = list(zip(self.limit.tolist(), self._iv.tolist()))  # (limit, dithered) per axis
 
     # ----- pins ------------------------------------------------------------------------------
@@ -245,11 +274,8 @@ class ThrusterFaultDetector:
 
     def forget(self) -> None:
         """After a gap in the ticks: the window starts again (the states are kept)."""
-        if self._recent_k:
-            W = self._buf[self._end - self._recent_k:self._end]
-            self._recent = (W[:, 2:6].copy(), W[:, 6:10].copy())
-            self._recent_k = 0
         self._end = self._n = 0
+        del self._rows[:]
         self._long = None
         self._votes = [("", 0)] * 4
 
@@ -258,14 +284,16 @@ class ThrusterFaultDetector:
         """The dither to add to this tick's command (4,) [N, N, N, N m]: +-amplitude, a fresh sign per
         axis from the seeded generator every tick ("random") or every other tick with its negative on
         the tick after ("doublet"); it is remembered for the next :meth:`update`."""
-        if not self._iv.any():
+        if not self._iv_any:
             return self._dither_now
         second = self.settings.dither_sequence == "doublet" and self._dither_ticks % 2 == 1
         self._dither_ticks += 1
         if second:
             self._dither_now = -self._dither_now
         else:
-            self._dither_now = self.dither_amplitude * np.where(self._rng.random(4) < 0.5, -1.0, 1.0)
+            if not self._signs:  # the generator's doubles in order, as rng.random(4) draws them, 64 ticks at a time
+                self._signs = list(self.dither_amplitude * np.where(self._rng.random((64, 4)) < 0.5, -1.0, 1.0))[::-1]
+            self._dither_now = self._signs.pop()
         return self._dither_now
 
     def update(self, t: float, u: np.ndarray | None, a: np.ndarray | None,
@@ -275,27 +303,31 @@ class ThrusterFaultDetector:
         gap (nothing to fit). Returns the decisions taken."""
         if u is None or a is None:
             return []
-        buf = self._buf
-        if self._end == len(buf):
-            keep = self.n_window - 1
-            buf[:keep] = buf[self._end - keep:self._end]
-            self._end = keep
-            shift = buf[0, 1]
-            buf[:keep, 1] -= shift
-            self._t0 += shift
-            np.cumsum(buf[:keep, :, None] * buf[:keep, None, :], axis=0, out=self._P[1:keep + 1])
-        row = buf[self._end]
-        row[2:6] = u
-        row[6:10] = a
-        if not np.isfinite(row[2:10]).all():  # the row is not taken (the next one overwrites it)
+        uu, aa = u.tolist(), a.tolist()
+        pp = _ZERO4 if p is None else p.tolist()
+        if not all(map(math.isfinite, uu + aa)):  # the row is not taken
             return []
+        rows, P = self._rows, self._P
+        if self._end == 2 * self.n_window:  # full: the oldest rows go (the sums are differences: they stay)
+            drop = self._end - (self.n_window - 1)
+            del rows[:drop]
+            P[:self._end - drop + 1] = P[drop:self._end + 1]
+            self._end -= drop
+            if rows[0][0] > REBASE_S:  # t0 moved to the first row's time, the sums made afresh: their
+                shift = rows[0][0]     # t^2 terms grow with t - t0, and their rounding with them
+                rows[:] = [(r[0] - shift, *r[1:]) for r in rows]
+                self._t0 += shift
+                P[0] = 0.0
+                for i, r in enumerate(rows):
+                    np.add(P[i], _products(r[0], r[1:5], r[5:9], r[9:13]), out=P[i + 1])
         if self._end == 0:
             self._t0 = t
-        row[1] = t - self._t0
-        row[10:14] = 0.0 if p is None else p
-        P = self._P
-        np.multiply.outer(row, row, out=P[self._end + 1])
-        P[self._end + 1] += P[self._end]
+        tr = t - self._t0
+        rows.append((tr, *uu, *aa, *pp))
+        end = self._end
+        if end == 0:
+            P[0] = 0.0
+        np.add(P[end], _products(tr, uu, aa, pp), out=P[end + 1])
         self._end += 1
         self._n = min(self._n + 1, self.n_window)
         n = self._n
@@ -306,13 +338,18 @@ class ThrusterFaultDetector:
         # The long fit (degraded, recovered: decisions that are not urgent) every LONG_EVERY_S; the
         # short one (a failure) every tick.
         self._tick += 1
-        if self._long is None or self._tick % self.long_every == 0:
-            self._long = self._fit(end - n, end, iv, False)
+        if self._tick % self.fit_every and self._long is not None:  # no fit this tick
+            return []
+        self._fits += 1
+        if self._long is None or self._fits % self.long_every == 0:
+            G, dof, _ = self._gram(end - n, end)
+            self._long = self._solve(G, n, dof, iv)
             for fit, e, se, x in zip(self.fits, *self._long):
                 fit.eta, fit.se, fit.excitation = e, se, x
         k = min(self.n_short, n)
-        self._recent_k = k
-        short_fit, G, dof = self._fit(end - k, end, iv, True)
+        G, dof, H = self._gram(end - k, end)
+        self._recent = (H, k)
+        short_fit = self._solve(G, k, dof, iv)
         # With a dither, least squares on the command as well: biased on a healthy axis (the command
         # follows the disturbance), but sharp when a failed axis's command runs away.
         short_ls = short_fit
@@ -321,95 +358,134 @@ class ThrusterFaultDetector:
             short_ls = self._solve(G, k, dof, False)  # only where the dither fit is suspicious
         self.short_fits = list(zip(short_fit[0], short_fit[1], short_ls[0], short_ls[1]))
         out: list[FaultDecision] = []
-        for axis in range(4):
-            if self.pins[axis] == PIN_AUTO:
-                out += self._axis(t, axis)
+        st = self.settings
+        zf, z, e_failed, e_degraded = st.z_failed, st.z, st.eta_failed, st.eta_degraded
+        for axis, (es, ss, el, sl), fit in zip(range(4), self.short_fits, self.fits):
+            if self.pins[axis] != PIN_AUTO:
+                continue
+            fe = fit.eta
+            # The common case, as _axis takes it: a healthy, testable axis whose fits all say so (no
+            # failure on the short window, neither failed nor degraded on the long one: NaN compares
+            # false) and at least one of them finite. Anything else goes through _axis.
+            if (self.state[axis] == HEALTHY and self.testable[axis] and not es + zf * ss < e_failed
+                    and not el + z * sl < e_failed and not fe + z * fit.se < e_degraded and (fe == fe or es == es)):
+                self._untestable_run[axis] = 0
+                self._lapse[axis] += 1
+                if self._lapse[axis] > self.n_lapse:
+                    self._votes[axis] = ("", 0)
+                continue
+            out += self._axis(t, axis)
         return out
 
-    def _fit(self, lo: int, hi: int, iv: bool, gram: bool = False):
-        """(eta, se, excitation), each 4 floats, from the buffer's rows lo .. hi-1 (1, t, u, a, p): a = eta u +
-        c0_b + c1_b (t - t_b) over these samples, one line in time per segment b of ``trend_s`` (the slow
-        disturbance), eta shared; NaN where the axis cannot be told (its instrument does not move enough).
-        ``iv``: the dither is the instrument on the axes that have one. ``gram``: also return the
-        detrended products and the degrees of freedom (for :meth:`_solve` on the other instrument).
+    def _fit(self, lo: int, hi: int, iv: bool):
+        """(eta, se, excitation), each 4 floats, from the window's rows lo .. hi-1 (see _gram, _solve)."""
+        G, dof, _ = self._gram(lo, hi)
+        return self._solve(G, hi - lo, dof, iv)
 
-        From sums: per segment, the detrended inner products of the columns x = (u, a, p) are the Schur
-        complement of the segment's Gram matrix of (1, t, x) in its (1, t) block,
-        Sxx - C' B^-1 C with B = [[n, St], [St, Stt]] and C = [Sx; Stx], pooled over the segments; a
-        segment's Gram matrix is the difference of two running sums."""
-        n = hi - lo
-        P = self._P
-        tcol = self._buf[lo:hi, 1]
-        rel_end = tcol[-1] - tcol[0]
-        if rel_end < self.settings.trend_s - 1e-9:  # one segment (the short window's case)
-            dof = n - 2.0
-            H = P[hi] - P[lo]
-            (c, st, _), (_, stt, _) = H[:2, :3].tolist()  # n, St, Stt
-            var = stt - st * st / c  # the sum of (t - mean)^2
-            if var > 1e-12:
-                B_inv = np.array([[stt, -st], [-st, c]]) / (c * var)
-            else:  # t does not vary: only the mean is taken out
-                B_inv = np.array([[1.0 / c, 0.0], [0.0, 0.0]])
-            C = H[:2, 2:]
-            raw = H[2:, 2:]
-            G = raw - C.T @ (B_inv @ C)
+    def _gram(self, lo: int, hi: int):
+        """The detrended inner products of the rows lo .. hi-1 per axis, their degrees of freedom, and
+        the rows' raw sums (_products' layout): a = eta u + c0_b + c1_b (t - t_b) over these samples, one
+        line in time per segment b of ``trend_s`` (the slow disturbance), eta shared.
+
+        From sums: per segment, the detrended inner product of two columns x, y of (u, a, p) is the Schur
+        complement of the segment's Gram matrix of (1, t, x, y) in its (1, t) block,
+        Sxy - [Sx, Stx] B^-1 [Sy, Sty]' with B = [[n, St], [St, Stt]], pooled over the segments; a
+        segment's sums are the difference of two running sums. Returns G, per axis (suu, saa, sua, spp,
+        spu, spa, the raw sums of u^2 and of p^2)."""
+        P, rows = self._P, self._rows
+        trend = self.settings.trend_s
+        if rows[hi - 1][0] - rows[lo][0] < trend - 1e-9:  # one segment (the short window's case)
+            segments = ((lo, hi),)
+            dof = hi - lo - 2.0
         else:
-            # Segments (in plain floats: a few dozen rows): a row's is int(rel / trend_s + 1e-9), a new
-            # one where it changes; one too short to take a line out of (under 3 rows) is left out.
-            inv_trend = 1.0 / self.settings.trend_s
-            tl = tcol.tolist()
-            t_first = tl[0]
-            starts, ends = [], []
-            begin, cur = 0, 0
-            for i in range(1, n + 1):
-                b = int((tl[i] - t_first) * inv_trend + 1e-9) if i < n else -1
-                if b != cur:
-                    if i - begin >= 3:
-                        starts.append(lo + begin)
-                        ends.append(lo + i)
-                    begin, cur = i, b
-            dof = float(sum(ends) - sum(starts)) - 2.0 * len(starts)
-            Hs = P[ends] - P[starts]  # per segment
-            B_inv = []
-            for (c, st), (_, stt) in Hs[:, :2, :2].tolist():
-                var = stt - st * st / c  # the sum of (t - mean)^2 in the segment
-                if var > 1e-12:
-                    d = 1.0 / (c * var)
-                    B_inv.append(((stt * d, -st * d), (-st * d, c * d)))
-                else:  # t does not vary: only the mean is taken out
-                    B_inv.append(((1.0 / c, 0.0), (0.0, 0.0)))
-            C = Hs[:, :2, 2:]
-            raw = Hs[:, 2:, 2:].sum(axis=0)
-            G = raw - (C.transpose(0, 2, 1) @ (np.array(B_inv) @ C)).sum(axis=0) if B_inv else raw
-        G = (G[_GI, _GJ], np.diagonal(raw).tolist())  # uu aa ua pp pu pa, each (4,); the raw sum of squares
-        fit = self._solve(G, n, dof, iv)
-        return (fit, G, dof) if gram else fit
+            # Segments: a row's is int(rel / trend_s + 1e-9), nondecreasing in time, so each one's first row
+            # is found by bisection; one too short to take a line out of (under 3 rows) is left out.
+            inv_trend = 1.0 / trend
+            t_first = rows[lo][0]
 
-    def _solve(self, G: tuple[np.ndarray, list[float]], n: int, dof: float, iv: bool):
-        """(eta, se, excitation), each a list of 4 floats, from the detrended products ``G`` (6, 4) and the
-        columns' raw sums of squares (12); ``iv``: the dither is the instrument on the axes that have one,
-        else the command itself (least squares). In plain floats: four axes are cheaper so than as arrays."""
-        suu, saa, sua, spp, spu, spa = G[0].tolist()
-        raw = G[1]
+            def segment(i: int) -> int:
+                return int((rows[i][0] - t_first) * inv_trend + 1e-9)
+
+            seg, begin = [], lo
+            while begin < hi:
+                nxt = bisect.bisect_left(range(begin, hi), segment(begin) + 1, key=segment) + begin
+                if nxt - begin >= 3:
+                    seg.append((begin, nxt))
+                begin = nxt
+            segments = tuple(seg)
+            dof = float(sum(e - b for b, e in segments)) - 2.0 * len(segments)
+        if len(segments) == 1 and segments[0] == (lo, hi):  # the whole window one segment: directly
+            H = (P[hi] - P[lo]).tolist()
+            c, st, stt = H[0], H[1], H[2]
+            var = stt - st * st / c
+            if var > 1e-12:
+                b00, b01, b11 = stt / (c * var), -st / (c * var), 1.0 / var
+            else:
+                b00, b01, b11 = 1.0 / c, 0.0, 0.0
+            G = []
+            for i, dithered in zip(range(3, 51, 12), self._iv_list):
+                (su, sa, sp, stu, sta, stp, suu, saa, sua, spp, spu, spa) = H[i:i + 12]
+                wu0, wu1 = b00 * su + b01 * stu, b01 * su + b11 * stu  # B^-1 [Su, Stu]'
+                wa0, wa1 = b00 * sa + b01 * sta, b01 * sa + b11 * sta
+                if dithered:
+                    wp0, wp1 = b00 * sp + b01 * stp, b01 * sp + b11 * stp
+                    G.append((suu - (su * wu0 + stu * wu1), saa - (sa * wa0 + sta * wa1), sua - (su * wa0 + stu * wa1),
+                              spp - (sp * wp0 + stp * wp1), spu - (sp * wu0 + stp * wu1), spa - (sp * wa0 + stp * wa1),
+                              suu, spp))
+                else:  # the dither's products: zeros, never used
+                    G.append((suu - (su * wu0 + stu * wu1), saa - (sa * wa0 + sta * wa1), sua - (su * wa0 + stu * wa1),
+                              0.0, 0.0, 0.0, suu, 0.0))
+            return G, dof, H
+        G = [[0.0] * 8 for _ in range(4)]
+        H_all = (P[hi] - P[lo]).tolist()
+        for b, e in segments:
+            H = (P[e] - P[b]).tolist()
+            c, st, stt = H[0], H[1], H[2]
+            var = stt - st * st / c  # the sum of (t - mean)^2 in the segment
+            if var > 1e-12:
+                b00, b01, b11 = stt / (c * var), -st / (c * var), 1.0 / var
+            else:  # t does not vary: only the mean is taken out
+                b00, b01, b11 = 1.0 / c, 0.0, 0.0
+            for i, g, dithered in zip(range(3, 51, 12), G, self._iv_list):
+                (su, sa, sp, stu, sta, stp, suu, saa, sua, spp, spu, spa) = H[i:i + 12]
+                wu0, wu1 = b00 * su + b01 * stu, b01 * su + b11 * stu  # B^-1 [Su, Stu]'
+                wa0, wa1 = b00 * sa + b01 * sta, b01 * sa + b11 * sta
+                g[0] += suu - (su * wu0 + stu * wu1)
+                g[1] += saa - (sa * wa0 + sta * wa1)
+                g[2] += sua - (su * wa0 + stu * wa1)
+                g[6] += suu
+                if dithered:  # the dither's products (no dither: zeros, never used)
+                    wp0, wp1 = b00 * sp + b01 * stp, b01 * sp + b11 * stp
+                    g[3] += spp - (sp * wp0 + stp * wp1)
+                    g[4] += spu - (sp * wu0 + stp * wu1)
+                    g[5] += spa - (sp * wa0 + stp * wa1)
+                    g[7] += spp
+        return G, dof, H_all
+
+    def _solve(self, G: list[list[float]], n: int, dof: float, iv: bool):
+        """(eta, se, excitation), each a list of 4 floats, from the detrended products ``G`` (see _gram);
+        ``iv``: the dither is the instrument on the axes that have one, else the command itself (least
+        squares)."""
         div = max(dof - 1.0, 1.0)
         min_exc = self.settings.min_excitation
         etas, ses, excs = [math.nan] * 4, [math.nan] * 4, [0.0] * 4
         for i, (lim, dithered) in enumerate(self._axis_consts):
+            suu, saa, sua, spp, spu, spa, raw_uu, raw_pp = G[i]
             use_p = iv and dithered
             if use_p:
-                szz, szu, sza = spp[i], spu[i], spa[i]
+                szz, szu, sza, raw = spp, spu, spa, raw_pp
             else:
-                szz = szu = suu[i]
-                sza = sua[i]
+                szz = szu = suu
+                sza, raw = sua, raw_uu
             # An instrument constant over the window (a dither of one sign throughout): no spread, not the
             # rounding left of the sums it cancels out of.
-            if szz <= 1e-9 * raw[8 + i if use_p else i]:
+            if szz <= 1e-9 * raw:
                 szz = 0.0
-            x = excs[i] = math.sqrt(szz / n) / lim
+            x = excs[i] = math.sqrt(max(szz, 0.0) / n) / lim
             ok = x >= min_exc or (use_p and szz > 0.0)
             if ok and abs(szu) > 0.25 * szz:  # the instrument moves the command
                 e = etas[i] = sza / szu
-                s2 = max(saa[i] - 2.0 * e * sua[i] + e * e * suu[i], 0.0) / div
+                s2 = max(saa - 2.0 * e * sua + e * e * suu, 0.0) / div
                 ses[i] = math.sqrt(s2 * szz) / abs(szu)
         return etas, ses, excs
 
@@ -432,7 +508,7 @@ class ThrusterFaultDetector:
         if not ok:
             self._votes[axis] = ("", 0)
             return out
-        want, eta, why = "", math.nan, ""
+        want, eta, why = "", math.nan, (math.nan, math.nan)  # why: the fit's (eta, se), written at a decision
         since = t - self._decided_at[axis]  # a fit judges only what came after the axis's last decision
         failed_iv = math.isfinite(eta_s) and eta_s + s.z_failed * se_s < s.eta_failed
         # Least squares alone convicts only beside a dither fit that is at least not healthy-looking.
@@ -440,16 +516,16 @@ class ThrusterFaultDetector:
                      and (not self._iv[axis] or (math.isfinite(eta_s) and eta_s < s.eta_degraded - 0.25)))
         if (failed_iv or failed_ls) and since >= s.fail_window_s:  # the short window: a failure
             e, se = (eta_s, se_s) if failed_iv else (eta_ls, se_ls)
-            want, eta, why = FAILED, 0.0, f"eta {e:.2f}+-{se:.2f}"
+            want, eta, why = FAILED, 0.0, (e, se)
         elif math.isfinite(fit.eta) and since >= s.window_s:
             hi, lo = fit.eta + s.z * fit.se, fit.eta - s.z * fit.se
-            why = f"eta {fit.eta:.2f}+-{fit.se:.2f}"
             if hi < s.eta_failed:
                 want, eta = FAILED, 0.0
             elif hi < s.eta_degraded and fit.eta > s.eta_failed:
                 want, eta = DEGRADED, min(max(fit.eta, s.eta_failed), s.eta_degraded)
             elif lo > s.eta_recovered:
                 want, eta = HEALTHY, 1.0
+            why = (fit.eta, fit.se)
         if not want or (want == self.state[axis] and want != DEGRADED):
             # A candidate survives a tick or two without support (a fit that bounces), not more.
             self._lapse[axis] += 1
@@ -472,7 +548,7 @@ class ThrusterFaultDetector:
         self._lapse[axis] = 0
         if count >= self.n_confirm:
             self._votes[axis] = ("", 0)
-            out += self._decide(t, axis, want, eta, why)
+            out += self._decide(t, axis, want, eta, f"eta {why[0]:.2f}+-{why[1]:.2f}")
         return out
 
     def _decide(self, t: float, axis: int, state: str, eta: float, why: str,
@@ -485,13 +561,9 @@ class ThrusterFaultDetector:
             self._decided_at[axis] = t
             self._eta_acc[axis] = [eta, 1] if state == DEGRADED else [0.0, 0]
         c = math.nan
-        if self._recent_k:
-            W = self._buf[self._end - self._recent_k:self._end]
-            U, A = W[:, 2:6], W[:, 6:10]
-        else:
-            U, A = self._recent if self._recent is not None else (None, None)
-        if U is not None and state in (FAILED, DEGRADED):
-            c = float(np.mean(A[:, axis] - eta * U[:, axis]))
+        if self._recent is not None and state in (FAILED, DEGRADED):
+            H, k = self._recent
+            c = (H[4 + 12 * axis] - eta * H[3 + 12 * axis]) / k  # the mean of a - eta u over the short window
         return [self._record(FaultDecision(t, axis, state, eta, why, c))]
 
     def _record(self, d: FaultDecision) -> FaultDecision:
