@@ -233,3 +233,15 @@ def test_a_config_dir_s_model_is_found_by_name(tmp_path, monkeypatch):
     assert resolve_model_path("nn2") == MODELS_DIR / "nn2.json"  # the shipped ones still there
     with pytest.raises(ModelFileError, match="known: .*mine"):
         resolve_model_path("nope")
+
+
+def test_python_dash_m_companion_is_the_command():
+    """``python -m companion`` (a checkout without the entry point installed) runs the same CLI."""
+    import subprocess
+    import sys
+
+    from companion import __version__
+
+    r = subprocess.run([sys.executable, "-m", "companion", "--version"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == f"companion {__version__}"
