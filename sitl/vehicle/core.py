@@ -178,7 +178,10 @@ class SitlVehicle(SimParameters, Commands):
 
     # ----- output streams ---------------------------------------------------------------------------
     def _next_due_us(self) -> int:
-        due = [self.next_us[k] for k, iv in self.interval_us.items() if iv > 0]
+        # ESC_TELEMETRY outside SIM_ESC_REPORT 2 sends nothing: its grid must not split the plant's steps
+        # (a run asked for it, as the companion does, would integrate differently).
+        quiet = ESC_TELEMETRY_STREAMS if int(self.opt.esc_reports) != ESC_REPORT_TELEMETRY else ()
+        due = [self.next_us[k] for k, iv in self.interval_us.items() if iv > 0 and k not in quiet]
         return min(due) if due else self.t_us + int(LOCKSTEP_FRAME_S * 1e6)
 
     def _trigger(self) -> str | None:
