@@ -298,3 +298,36 @@ def test_ardusub_sitl_and_esc_telemetry(tmp_path):
         assert state.reporting and state.failed_axes() == frozenset()
     else:
         assert not state.seen
+
+
+def test_a_partly_lost_axis_is_told_to_the_autopilot_as_its_efficiency():
+    """The companion's per-tick step (Companion._esc_decide) on the BlueROV2 Heavy's eight motors: ESC 0
+    stops turning, so surge, sway and yaw keep 0.75 of their allocation: set_efficiency, one STATUSTEXT
+    and a log line; nothing is failed (the autopilot's failed axes come from eta 0 only)."""
+    from types import SimpleNamespace
+
+    from companion.config import resolve_vehicle
+    from companion.core.escstate import EscState
+    from companion.runtime import Companion
+
+    table = load_vehicle(resolve_vehicle("bluerov2-heavy")).motor_table
+    told, texts, notes, changes = [], [], [], []
+    queue: list = []
+    stub = SimpleNamespace(
+        esc=EscState(table), _esc_eta=np.ones(4),
+        link=SimpleNamespace(take_esc_reports=lambda: [queue.pop(0) for _ in range(len(queue))]),
+        ap=SimpleNamespace(set_efficiency=lambda eta: told.append(np.array(eta))),
+        statustext=lambda text, severity: texts.append((text, severity)), _note=notes.append)
+    demand = np.array([-0.4, 0.2, 0.3, 0.1])  # ESC 0's output 0.7
+    outputs = table.matrix @ demand
+    for k in range(30):
+        t = 0.2 * k
+        stub.esc.command(t, demand)
+        queue.extend((t, e, 0.0 if (e == 0 and t >= 3.0) else 3000.0 * abs(o) + k, k)
+                     for e, o in zip(table.esc, outputs, strict=True))
+        changes.append(Companion._esc_decide(stub, t))
+    assert sum(changes) == 1 and len(told) == 1  # told once, when it changed
+    np.testing.assert_allclose(told[0], [0.75, 0.75, 1.0, 0.75])
+    assert texts == [("ESC 0 failed (not turning): X 0.75 Y 0.75 N 0.75", mav.MAV_SEVERITY_WARNING)]
+    assert len(notes) == 1 and "ESC 0 failed (not turning) at t=" in notes[0]
+    assert stub.esc.failed_axes() == frozenset()
