@@ -15,9 +15,9 @@ import pytest
 from companion.cli import main as cli_main
 from companion.config import load_vehicle
 from companion.core.vehicle import VehicleParams
-from companion.ident.cli import dump_toml
 from companion.ident.estimate import Flight, identify, start_values
 from companion.ident.logs import read_flight
+from companion.ident.synthetic import draw_vehicle
 from companion.sim import SimLog, simulate, write_log
 from sitl.faults import ThrusterFault
 from sitl.mismatch import PlantSpec
@@ -29,31 +29,6 @@ TOL_WEAK = {"y_vv": 0.10}
 MASS = ("m_x", "m_y", "m_z", "i_z")
 LIN = ("x_u", "y_v", "z_w", "n_r")
 QUAD = ("x_uu", "y_vv", "z_ww", "n_rr")
-
-
-def draw_vehicle(seed: int, path: Path, scale: np.ndarray | None = None) -> dict[str, float]:
-    """A vehicle whose eq. (3) parameters are the paper's times U(0.7, 1.3) each (W - B too); limits
-    the paper's. ``scale``: its thrusters make this times the paper's force per command (full_scale)."""
-    rng = np.random.default_rng(seed)
-    p = load_vehicle()
-    mass, lin, quad = (np.array(v) * rng.uniform(0.7, 1.3, 4) for v in (p.mass, p.linear_damping,
-                                                                            p.quadratic_damping))
-    buoyancy = p.buoyancy * rng.uniform(0.7, 1.3)
-    w_minus_b = (p.weight - p.buoyancy) * rng.uniform(0.7, 1.3)
-    k = np.ones(4) if scale is None else np.asarray(scale)
-    data = {
-        "mass": dict(zip(MASS, mass.tolist(), strict=True)),
-        "damping": {"linear": dict(zip(LIN, lin.tolist(), strict=True)),
-                    "quadratic": dict(zip(QUAD, quad.tolist(), strict=True))},
-        "restoring": {"weight": buoyancy + w_minus_b, "buoyancy": buoyancy},
-        "limits": {"speed": dict(zip("uvwr", p.speed_limits, strict=True)),
-                   "thrust": dict(zip("xyzn", (np.array(p.thrust_limits) * np.maximum(k, 1.0)).tolist(), strict=True))},
-        "command": {"full_scale": (p.full_scale_array * k).tolist()},
-    }
-    path.write_text(dump_toml(data))
-    truth = {**data["mass"], **data["damping"]["linear"], **data["damping"]["quadratic"], "w_minus_b": w_minus_b}
-    truth.update({f"k_{a}": float(k[i]) for i, a in enumerate("xyzn")})
-    return truth
 
 
 def params_of(path: Path) -> dict[str, float]:
