@@ -423,8 +423,11 @@ class Companion(Requests, ControlLoop):
             self.statustext(text, severity)
 
     def _esc_command(self, tau: np.ndarray) -> None:
-        """What the motors were just told (the normalised axis demand), for the ESC telemetry's test."""
-        self.esc.command(self.link.vehicle_time_now(), thrust.normalise(tau, thrust.scale_of(self.full_scale)))
+        """What the motors were just told (the normalised axis demand), for the ESC telemetry's test (the
+        control loop's, after each command it sends; clipped as :meth:`_send` clips it)."""
+        lim = self.ap.params.thrust_limit_array
+        safe = np.clip(np.where(np.isfinite(tau), tau, 0.0), -lim, lim)
+        self.esc.command(self.link.vehicle_time_now(), thrust.normalise(safe, thrust.scale_of(self.full_scale)))
 
     def _esc_decide(self, t: float) -> bool:
         """The ESC telemetry since the last tick into core/escstate.py, its decisions said (STATUSTEXT,
@@ -456,7 +459,6 @@ class Companion(Requests, ControlLoop):
         safe = np.clip(np.where(np.isfinite(tau), tau, 0.0), -lim, lim)  # never an out-of-limit command
         self._released = False
         self.output.send(safe)
-        self._esc_command(safe)
 
     def _idle(self) -> None:
         """Nothing to fly: neutral thrust where the companion is the autopilot; beside one, the sticks
@@ -470,4 +472,3 @@ class Companion(Requests, ControlLoop):
         if not self._released:
             self._released = True
             self.output.release()  # neutral, then the channels released (output.release_overrides)
-            self._esc_command(np.zeros(4))

@@ -186,6 +186,7 @@ class ControlLoop:
                     last_tick_t = sample.t
                     next_tick = t_start + (math.floor((sample.t - t_start) / T + 1e-6) + 1) * T
                     self._idle()
+                    self._esc_command(np.zeros(4))
                     last_sent = time.monotonic()
                     continue
                 idle_pace = None
@@ -239,8 +240,10 @@ class ControlLoop:
                 self.counters.refreshes += 1
             if self.onboard and not self._active():
                 self._release()  # yielded since the tick (the pilot, ArduSub's mode): nothing more
+                self._esc_command(np.zeros(4))
             else:
                 self._send(command)
+                self._esc_command(command)  # what the motors were told, for the ESC telemetry's test
             last_sent = time.monotonic()
             self._report_tick(last_sent)
 
