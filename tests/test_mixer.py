@@ -256,3 +256,13 @@ def test_mixer_rejects_impossible_factors():
         Mixer((0, 1), ((1.0, 1.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0)), 10.0, 0.2)
     with pytest.raises(MixerError, match="strictly increasing"):
         Mixer((1, 0), ((1.0, 1.0, 0.0, 1.0), (0.0, 0.0, 1.0, 0.0)), 10.0, 0.2)
+
+
+def test_full_scale_is_the_force_of_a_pure_demand_for_any_factors():
+    """Factors other than +-1 (a 45-degree frame's 0.7): full scale is what a pure demand +1 makes, and
+    a reachable force still round-trips."""
+    m = Mixer((0, 1, 2, 3), ((0.7, 0.7, 0.0, 1.0), (0.7, -0.7, 0.0, -1.0), (0.0, 0.0, 1.0, 0.0),
+                             (0.0, 0.0, 1.0, 0.0)), 40.0, 0.2)
+    np.testing.assert_allclose(m.full_scale, [m.force(np.eye(4)[i])[i] for i in range(4)], rtol=1e-12)
+    tau = m.force(np.array([0.2, -0.1, 0.3, 0.05]))
+    np.testing.assert_allclose(m.force(m.demand(tau)), tau, atol=1e-6 * float(np.max(m.full_scale)))

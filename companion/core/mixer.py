@@ -116,7 +116,8 @@ class Mixer:
                 raise MixerError(name, f"must be a finite number {what}, got {value!r}")
         # o = A @ n for n = (n_x, n_y, n_z down, n_n); the force of a unit output along D (X, Y, Z down, N).
         d = a * np.array([1.0, 1.0, 1.0, self.yaw_arm])
-        full = self.thrust * np.sum(np.abs(d) * np.abs(a), axis=0)
+        o = np.clip(a, -1.0, 1.0)  # each motor's output for a pure demand +1 on each axis
+        full = self.thrust * np.sum(d * o * np.abs(o), axis=0)
         for i, name in enumerate(("x", "y", "z", "n")):
             if full[i] <= 0:
                 raise MixerError("factors", f"no motor drives axis {name} (every factor {i} is 0)")
