@@ -293,3 +293,46 @@ def test_fitting_every_other_tick_decides_as_fitting_every_tick_within_one_tick(
     assert [(d.axis, d.state) for d in every_other] == [(d.axis, d.state) for d in every_tick]
     for a, b in zip(every_tick, every_other):
         assert abs(b.t - a.t) <= 0.25 + 1e-9, (a, b)
+
+
+
+def _saturated(det: ThrusterFaultDetector, eta: float, t0: float, seconds: float, d: np.ndarray, seed: int):
+    """``seconds`` of steps with sway's command held at its limit (the controller wound up against it) and
+    sway delivering ``eta`` of it, the other axes wandering; ``d`` the disturbance on sway per step."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(int(seconds / det.T)):
+        t = t0 + k * det.T
+        u = np.clip(0.3 * LIMIT * rng.standard_normal(4), -LIMIT, LIMIT)
+        u[1] = -LIMIT[1]
+        a = u.copy()
+        a[1] = eta * u[1] + d[k]
+        out += det.update(t, u, a)
+    return out
+
+
+def test_a_failed_axis_whose_command_saturates_is_found_by_the_gap_test():
+    """No wiggle to fit (the short window reads nothing), but the step needs less than the command by more
+    than any disturbance within the bound explains: failed within confirm_s of the failure."""
+    det = _detector()
+    assert _feed(det, np.ones(4), 60.0, seed=5) == []
+    rng = np.random.default_rng(3)
+    # Saturated and healthy first (nothing to decide), so that the short window sees no change to fit.
+    assert [x for x in _saturated(det, 1.0, 60.0, 20.0, rng.normal(0.0, 1.0, 20), seed=4) if x.axis == 1] == []
+    # Opposing the command (at -25 N), as in the flights where it saturated: eta <= (-10 + 14) / 25 = 0.16.
+    d = 10.0 + rng.normal(0.0, 1.0, 60)
+    decisions = [x for x in _saturated(det, 0.0, 80.0, 60.0, d, seed=4) if x.axis == 1]
+    assert math.isnan(det.short_fits[1][0])  # the fit cannot tell: only the gap test could
+    assert decisions and decisions[0].state == FAILED and decisions[0].why.startswith("saturated"), decisions
+    s = det.settings
+    assert decisions[0].t - 80.0 <= s.confirm_s + 1.0
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_a_half_thruster_whose_command_saturates_is_not_taken_for_failed(seed):
+    """eta 0.5 with the worst disturbance within the bound, drawn anywhere in it: never failed."""
+    det = _detector()
+    assert _feed(det, np.ones(4), 60.0, seed=5) == []
+    d = np.random.default_rng(seed).uniform(-BOUND[1], BOUND[1], 120)
+    decisions = _saturated(det, 0.5, 60.0, 120.0, d, seed=seed)
+    assert FAILED not in [x.state for x in decisions if x.axis == 1], decisions

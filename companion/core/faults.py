@@ -30,9 +30,18 @@ only after it has held for ``confirm_s`` (a tick boundary, then the autopilot ac
 - recovered: eta - z s > ``eta_recovered`` (hysteresis: above the degraded threshold).
 
 A failed thruster is also found while its command sits at the limit (a saturated command has no
-wiggle to fit): the gap test. The apparent disturbance a - u then is the real one less the whole
-command, beyond the observer's bound (the largest disturbance the design expects) for ``confirm_s``
-with the command on the limit side: |a - u| > bound and sign(a - u) = -sign(u) and |u| > |a|.
+wiggle to fit; the controller winds up against the thrust it no longer has): the gap test. With the
+disturbance within the observer's bound (the largest the design expects), a = eta u + d gives
+eta <= (a sgn(u) + bound) / |u|; the axis is failed when that is under ``eta_failed`` for
+``confirm_s`` with |u| at 90 % of its limit or more. A half thruster cannot pass it (its a sgn(u) is
+about |u| / 2 less a disturbance within the bound).
+
+Where the long window has already found a fault on the axis (degraded, or its fit below
+``eta_degraded`` with confidence), the short window's failure test is taken at ``z_corroborated``
+standard errors, and a degraded axis can be found failed on the long window once the samples since
+its decision fill the short one; an axis is not decided degraded while the short window reads it
+lower than the long one with confidence (a failure's first seconds read as a blend on the long
+window).
 
 Where the axis's command does not vary enough (its detrended spread under ``min_excitation`` of the
 thrust limit) the fit cannot tell a thruster from a current: the axis is ``untestable`` and no
@@ -87,6 +96,7 @@ class DetectorSettings:
     eta_recovered: above it (with confidence) a degraded or failed axis is healthy again.
     z: the confidence multiple of the fit's standard error.
     z_failed: the same for the failure test (on the short window; eta_failed is far from a healthy 1).
+    z_corroborated: the failure test's multiple where the long window has found a fault on the axis.
     confirm_s: a decision holds this long before it is taken [s].
     min_excitation: the command's detrended spread needed to test an axis, a share of its limit.
     min_samples: the fewest samples in a window to fit.
@@ -102,6 +112,7 @@ class DetectorSettings:
     eta_recovered: float = 0.88
     z: float = 2.0
     z_failed: float = 2.0
+    z_corroborated: float = 1.0
     confirm_s: float = 3.0
     min_excitation: float = 0.04
     min_samples: int = 6
@@ -121,7 +132,7 @@ class DetectorSettings:
         if not (0.0 < self.eta_failed < self.eta_degraded < self.eta_recovered <= 1.0):
             raise ValueError("thresholds must satisfy 0 < eta_failed < eta_degraded < eta_recovered <= 1, got "
                              f"{self.eta_failed}, {self.eta_degraded}, {self.eta_recovered}")
-        for name in ("window_s", "trend_s", "fail_window_s", "z", "z_failed", "min_excitation"):
+        for name in ("window_s", "trend_s", "fail_window_s", "z", "z_failed", "z_corroborated", "min_excitation"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
@@ -225,6 +236,8 @@ class ThrusterFaultDetector:
         self.n_short = max(settings.min_samples, int(round(settings.fail_window_s / self.T)))
         self.short_fits = [(math.nan,) * 4] * 4
         self._untestable_run = [0] * 4
+        self._gap_run = [0] * 4  # consecutive rows that pass the gap test (a saturated command, below)
+        self._gap_consts = list(zip((0.9 * self.limit).tolist(), self.bound.tolist()))  # (saturated from, bound)
         self._decided_at = [-math.inf] * 4  # the time of each axis's last decision
         self._eta_acc = [[0.0, 0] for _ in range(4)]  # (sum, count) of a degraded axis's fits
         self._lapse = [0] * 4
@@ -276,6 +289,7 @@ class ThrusterFaultDetector:
         """After a gap in the ticks: the window starts again (the states are kept)."""
         self._end = self._n = 0
         del self._rows[:]
+        self._gap_run = [0] * 4
         self._long = None
         self._votes = [("", 0)] * 4
 
@@ -330,6 +344,11 @@ class ThrusterFaultDetector:
         np.add(P[end], _products(tr, uu, aa, pp), out=P[end + 1])
         self._end += 1
         self._n = min(self._n + 1, self.n_window)
+        gap_run = self._gap_run
+        e_failed = self.settings.eta_failed
+        for i, ui, ai, (sat, bnd) in zip(range(4), uu, aa, self._gap_consts):
+            # eta at most (a sgn(u) + bound) / |u| whatever the disturbance within its bound: below eta_failed
+            gap_run[i] = gap_run[i] + 1 if abs(ui) >= sat and (ai * ui + bnd * abs(ui)) < e_failed * ui * ui else 0
         n = self._n
         if n < self.settings.min_samples:
             return []
@@ -368,7 +387,8 @@ class ThrusterFaultDetector:
             # failure on the short window, neither failed nor degraded on the long one: NaN compares
             # false) and at least one of them finite. Anything else goes through _axis.
             if (self.state[axis] == HEALTHY and self.testable[axis] and not es + zf * ss < e_failed
-                    and not el + z * sl < e_failed and not fe + z * fit.se < e_degraded and (fe == fe or es == es)):
+                    and not el + z * sl < e_failed and not fe + z * fit.se < e_degraded and (fe == fe or es == es)
+                    and not self._gap_run[axis]):
                 self._untestable_run[axis] = 0
                 self._lapse[axis] += 1
                 if self._lapse[axis] > self.n_lapse:
@@ -496,7 +516,8 @@ class ThrusterFaultDetector:
             return []
         out: list[FaultDecision] = []
         eta_s, se_s, eta_ls, se_ls = self.short_fits[axis]
-        ok = math.isfinite(fit.eta) or math.isfinite(eta_s)
+        gap = self._gap_run[axis] >= self.fit_every  # every row since the last fit passed the gap test
+        ok = math.isfinite(fit.eta) or math.isfinite(eta_s) or gap
         # Testable or not: said once it has held for confirm_s, and only about an axis not healthy.
         run = self._untestable_run[axis] = 0 if ok else self._untestable_run[axis] + 1
         if self.testable[axis] and run >= self.n_confirm and self.state[axis] != HEALTHY:
@@ -514,15 +535,33 @@ class ThrusterFaultDetector:
         # Least squares alone convicts only beside a dither fit that is at least not healthy-looking.
         failed_ls = (math.isfinite(eta_ls) and eta_ls + s.z * se_ls < s.eta_failed
                      and (not self._iv[axis] or (math.isfinite(eta_s) and eta_s < s.eta_degraded - 0.25)))
+        # Where the long window has already found a fault (the axis degraded, or its fit below the degraded
+        # threshold with confidence), the short window need only say failed at z_corroborated: just after a
+        # failure the long window, mostly from before it, reads a blend (NN-1: eta 0.4-0.55 7-19 s after).
+        faulty = self.state[axis] == DEGRADED or (math.isfinite(fit.eta) and fit.eta + s.z * fit.se < s.eta_degraded)
+        failed_iv = failed_iv or (faulty and math.isfinite(eta_s) and eta_s + s.z_corroborated * se_s < s.eta_failed)
         if (failed_iv or failed_ls) and since >= s.fail_window_s:  # the short window: a failure
             e, se = (eta_s, se_s) if failed_iv else (eta_ls, se_ls)
             want, eta, why = FAILED, 0.0, (e, se)
-        elif math.isfinite(fit.eta) and since >= s.window_s:
+        elif gap and since >= s.fail_window_s and self.state[axis] != FAILED:
+            # The gap test (a saturated command has no wiggle to fit): with the disturbance within the
+            # observer's bound (the largest the design expects), eta is at most (a sgn(u) + bound) / |u|.
+            r = self._rows[-1]
+            e_max = (r[5 + axis] * math.copysign(1.0, r[1 + axis]) + self.bound[axis]) / abs(r[1 + axis])
+            want, eta, why = FAILED, 0.0, f"saturated, eta<={e_max:.2f}"
+        elif math.isfinite(fit.eta) and (since >= s.window_s or faulty and since >= s.fail_window_s):
             hi, lo = fit.eta + s.z * fit.se, fit.eta - s.z * fit.se
+            # A degraded axis may be found failed on the long window once the samples since its decision
+            # fill the short one (the share of the command sent is the same quantity before and after).
             if hi < s.eta_failed:
                 want, eta = FAILED, 0.0
+            elif since < s.window_s:
+                pass
             elif hi < s.eta_degraded and fit.eta > s.eta_failed:
-                want, eta = DEGRADED, min(max(fit.eta, s.eta_failed), s.eta_degraded)
+                # Not while the short window reads the axis lower than the long one with confidence: the
+                # fault is still growing (a failure's first seconds read as a blend on the long window).
+                if not (math.isfinite(eta_s) and eta_s + s.z * se_s < fit.eta):
+                    want, eta = DEGRADED, min(max(fit.eta, s.eta_failed), s.eta_degraded)
             elif lo > s.eta_recovered:
                 want, eta = HEALTHY, 1.0
             why = (fit.eta, fit.se)
@@ -548,7 +587,7 @@ class ThrusterFaultDetector:
         self._lapse[axis] = 0
         if count >= self.n_confirm:
             self._votes[axis] = ("", 0)
-            out += self._decide(t, axis, want, eta, f"eta {why[0]:.2f}+-{why[1]:.2f}")
+            out += self._decide(t, axis, want, eta, why if isinstance(why, str) else f"eta {why[0]:.2f}+-{why[1]:.2f}")
         return out
 
     def _decide(self, t: float, axis: int, state: str, eta: float, why: str,
