@@ -298,31 +298,38 @@ def test_fitting_every_other_tick_decides_as_fitting_every_tick_within_one_tick(
 
 def _saturated(det: ThrusterFaultDetector, eta: float, t0: float, seconds: float, d: np.ndarray, seed: int):
     """``seconds`` of steps with sway's command held at its limit (the controller wound up against it) and
-    sway delivering ``eta`` of it, the other axes wandering; ``d`` the disturbance on sway per step."""
+    sway delivering ``eta`` of it, the other axes wandering; ``d`` the disturbance on sway per step. With a
+    dither (NN-2) the command sent is the limit plus the dither, clipped: off the limit every other tick."""
     rng = np.random.default_rng(seed)
     out = []
-    for k in range(int(seconds / det.T)):
+    for k in range(int(round(seconds / det.T))):
         t = t0 + k * det.T
         u = np.clip(0.3 * LIMIT * rng.standard_normal(4), -LIMIT, LIMIT)
         u[1] = -LIMIT[1]
-        a = u.copy()
-        a[1] = eta * u[1] + d[k]
-        out += det.update(t, u, a)
+        p = det.dither() if det._iv_any else np.zeros(4)  # noqa: SLF001
+        sent = np.clip(u + p, -LIMIT, LIMIT)
+        a = sent.copy()
+        a[1] = eta * sent[1] + d[k]
+        out += det.update(t, sent, a, sent - u)
     return out
 
 
-def test_a_failed_axis_whose_command_saturates_is_found_by_the_gap_test():
+@pytest.mark.parametrize("T, dither", [(1.0, (0.0,) * 4), (0.25, (2.0, 3.0, 2.0, 1.0))])
+def test_a_failed_axis_whose_command_saturates_is_found_by_the_gap_test(T, dither):
     """No wiggle to fit (the short window reads nothing), but the step needs less than the command by more
-    than any disturbance within the bound explains: failed within confirm_s of the failure."""
-    det = _detector()
+    than any disturbance within the bound explains: failed within confirm_s of the failure (NN-1 as NN-2,
+    whose dither takes the command off the limit every other tick)."""
+    det = ThrusterFaultDetector(DetectorSettings(dither=dither), LIMIT, BOUND, T)
     assert _feed(det, np.ones(4), 60.0, seed=5) == []
     rng = np.random.default_rng(3)
     # Saturated and healthy first (nothing to decide), so that the short window sees no change to fit.
-    assert [x for x in _saturated(det, 1.0, 60.0, 20.0, rng.normal(0.0, 1.0, 20), seed=4) if x.axis == 1] == []
+    n = int(round(20.0 / T))
+    assert [x for x in _saturated(det, 1.0, 60.0, 20.0, rng.normal(0.0, 1.0, n), seed=4) if x.axis == 1] == []
     # Opposing the command (at -25 N), as in the flights where it saturated: eta <= (-10 + 14) / 25 = 0.16.
-    d = 10.0 + rng.normal(0.0, 1.0, 60)
+    d = 10.0 + rng.normal(0.0, 1.0, 3 * n)
     decisions = [x for x in _saturated(det, 0.0, 80.0, 60.0, d, seed=4) if x.axis == 1]
-    assert math.isnan(det.short_fits[1][0])  # the fit cannot tell: only the gap test could
+    if not any(dither):
+        assert math.isnan(det.short_fits[1][0])  # the fit cannot tell: only the gap test could
     assert decisions and decisions[0].state == FAILED and decisions[0].why.startswith("saturated"), decisions
     s = det.settings
     assert decisions[0].t - 80.0 <= s.confirm_s + 1.0

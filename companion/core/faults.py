@@ -346,9 +346,10 @@ class ThrusterFaultDetector:
         self._n = min(self._n + 1, self.n_window)
         gap_run = self._gap_run
         e_failed = self.settings.eta_failed
-        for i, ui, ai, (sat, bnd) in zip(range(4), uu, aa, self._gap_consts):
-            # eta at most (a sgn(u) + bound) / |u| whatever the disturbance within its bound: below eta_failed
-            gap_run[i] = gap_run[i] + 1 if abs(ui) >= sat and (ai * ui + bnd * abs(ui)) < e_failed * ui * ui else 0
+        for i, ui, ai, pi, (sat, bnd) in zip(range(4), uu, aa, pp, self._gap_consts):
+            # Saturated: the command without the dither (which takes it off the limit every other tick); eta
+            # at most (a sgn(u) + bound) / |u| whatever the disturbance within its bound: below eta_failed.
+            gap_run[i] = gap_run[i] + 1 if abs(ui - pi) >= sat and (ai * ui + bnd * abs(ui)) < e_failed * ui * ui else 0
         n = self._n
         if n < self.settings.min_samples:
             return []
