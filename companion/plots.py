@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,7 @@ def plot_run(log: SimLog, summary: dict, params, out_dir: str | Path, tag: str |
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tag = tag or f"{summary['model']}-{summary['scenario']}"
+    title_tag, tag = tag, re.sub(r"[^\w.+-]+", "_", tag)  # the files' names: no folders (a scenario file's path)
     t = log.column("t")
     pos = np.column_stack([log.column(c) for c in ("x", "y", "z")])
     ref = np.column_stack([log.column(c) for c in ("x_ref", "y_ref", "z_ref")])
@@ -41,7 +43,7 @@ def plot_run(log: SimLog, summary: dict, params, out_dir: str | Path, tag: str |
             zorder=2)
     ax.invert_zaxis()
     ax.set_xlabel("x [m]"), ax.set_ylabel("y [m]"), ax.set_zlabel("z [m] (down)")
-    ax.set_title(f"Fig. 2: path, {tag}")
+    ax.set_title(f"Fig. 2: path, {title_tag}")
     ax.legend()
     files.append(out / f"fig2-path-{tag}.png")
     fig.savefig(files[-1], dpi=110)
@@ -65,7 +67,7 @@ def plot_run(log: SimLog, summary: dict, params, out_dir: str | Path, tag: str |
     for a in axes:
         a.legend(loc="upper right", fontsize=8, ncol=4)
         a.grid(alpha=0.3)
-    fig.suptitle(f"Fig. 3/6: states and thrusts (dotted: limits), {tag}")
+    fig.suptitle(f"Fig. 3/6: states and thrusts (dotted: limits), {title_tag}")
     files.append(out / f"fig3-states-{tag}.png")
     fig.savefig(files[-1], dpi=110)
     plt.close(fig)
@@ -86,7 +88,7 @@ def plot_run(log: SimLog, summary: dict, params, out_dir: str | Path, tag: str |
     axes[0][0].set_ylabel("error [cm]")
     if traj:
         axes[0][0].legend(fontsize=8, ncol=3, loc="best")
-    fig.suptitle(f"Fig. 4/5: tracking errors after {SETTLE_S:g} s, {tag}")
+    fig.suptitle(f"Fig. 4/5: tracking errors after {SETTLE_S:g} s, {title_tag}")
     files.append(out / f"fig4-errors-{tag}.png")
     fig.savefig(files[-1], dpi=110)
     plt.close(fig)

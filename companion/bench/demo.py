@@ -32,7 +32,8 @@ def run_demo(model: str = "nn1", scenario: str = "disturbed", mission: str = "pa
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    tag = f"{Path(model).stem}-{scenario}-udp" + ("" if speedup is None else f"-x{speedup:g}")
+    # Names and files alike (a scenario or model given as a file path: its stem, not its folders).
+    tag = f"{Path(model).stem}-{Path(scenario).stem}-udp" + ("" if speedup is None else f"-x{speedup:g}")
     clock = ["--lockstep"] if speedup is None else ["--speedup", str(speedup)]
     sitl_log, comp_log, comp_summary = out / f"{tag}-sitl.csv", out / f"{tag}.csv", out / f"{tag}-companion.json"
     scen = load_scenario(scenario)
