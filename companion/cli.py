@@ -380,7 +380,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_campaign)
 
     p = sub.add_parser("identify", help="a vehicle file from logged flights: mass, damping, W - B, command scale")
-    from companion.ident.cli import add_arguments as add_identify_arguments, main as identify_main
+    from companion.ident.cli import add_arguments as add_identify_arguments
+    from companion.ident.cli import main as identify_main
 
     add_identify_arguments(p)
     p.set_defaults(func=identify_main)

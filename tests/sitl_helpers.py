@@ -15,6 +15,30 @@ from sitl.scenario import load_scenario
 from sitl.vehicle import SitlOptions, SitlVehicle
 
 
+class CapturedEndpoint:
+    """An Endpoint's encoder and send, keeping the messages (no socket: the wire format is pymavlink's)."""
+
+    def __init__(self) -> None:
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+        self.encoder = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
+        self.sent: list = []
+
+    def send(self, msg) -> None:
+        self.sent.append(msg)
+
+
+def run_companion(comp, max_wall_s: float = 120.0) -> bool:
+    """``comp.run(start=True)`` in a thread of its own, joined within ``max_wall_s`` + 30 s (the test fails if
+    it is still running then); whether the mission completed."""
+    result = {}
+    th = threading.Thread(target=lambda: result.setdefault("ok", comp.run(start=True, max_wall_s=max_wall_s)))
+    th.start()
+    th.join(timeout=max_wall_s + 30.0)
+    assert not th.is_alive(), "the companion did not stop"
+    return bool(result.get("ok"))
+
+
 @contextmanager
 def sitl_thread(scenario: str = "nominal", can=None, **options):
     """A SitlVehicle serving on 127.0.0.1 (free port) in a background thread."""

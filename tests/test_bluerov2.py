@@ -7,11 +7,13 @@ from __future__ import annotations
 import json
 
 from companion.cli import main as cli_main
+from companion.config import CONFIG_DIR
 
 
 def test_the_heavy_flies_its_survey_disturbed_with_no_violation(capsys):
-    argv = ["simulate", "--vehicle", "bluerov2-heavy", "--models-dir", "config/models/bluerov2-heavy",
-            "--model", "nn2", "--mission", "survey-rov", "--scenario", "config/scenarios/bluerov2-disturbed.toml",
+    argv = ["simulate", "--vehicle", "bluerov2-heavy", "--models-dir", str(CONFIG_DIR / "models" / "bluerov2-heavy"),
+            "--model", "nn2", "--mission", "survey-rov",
+            "--scenario", str(CONFIG_DIR / "scenarios" / "bluerov2-disturbed.toml"),
             "--seed", "23", "--encoding", "rc_override", "--json"]
     assert cli_main(argv) == 0
     s = json.loads(capsys.readouterr().out)

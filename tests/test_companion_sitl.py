@@ -18,7 +18,7 @@ import pytest
 from companion.link.mavlink import mav
 from companion.process import read_log, start_sitl, stop_process
 from companion.sim import simulate
-from tests.sitl_helpers import Client, sitl_thread
+from tests.sitl_helpers import Client, run_companion, sitl_thread
 
 SHORT = """
 name = "short"
@@ -187,12 +187,8 @@ def test_can_end_to_end_on_the_virtual_bus(tmp_path, transport):
         rows = []
         comp = Companion(cfg, ap, params.full_scale_array,
                          log=lambda s, o, tau, ms: rows.append((s.t, s.x, o.reference)))
-        result = {}
-        th = threading.Thread(target=lambda: result.setdefault("ok", comp.run(start=True, max_wall_s=120)))
-        th.start()
-        th.join(timeout=150)
-        assert not th.is_alive()
-    assert result["ok"]
+        done = run_companion(comp, max_wall_s=120)
+    assert done
     assert can_in.received >= comp.counters.ticks and can_in.rejected == 0
     assert v.commands == can_in.received  # every command came over CAN, none over MAVLink
     err = [np.abs(x[:3] - ref[:3]).max() for t, x, ref in rows if t > 12.0]

@@ -19,7 +19,7 @@ from companion.link import thrust
 from companion.link.mavlink import mav
 from companion.process import read_log, start_sitl, stop_process
 from sitl.vehicle.options import ESC_RPM_FULL
-from tests.sitl_helpers import Client, sitl_thread
+from tests.sitl_helpers import Client, run_companion, sitl_thread
 from tests.test_companion_sitl import companion_cmd, mission_file
 
 
@@ -183,12 +183,8 @@ def test_companion_over_can_finds_a_failed_sway_thruster_from_esc_status(tmp_pat
         cfg = CompanionConfig(vehicle_address=v.ep.address, transport="can_raw", lockstep=True,
                               can=CanSettings("virtual", channel, node_id=100, kind="raw"))
         comp = Companion(cfg, ap, params.thrust_map)
-        result = {}
-        th = threading.Thread(target=lambda: result.setdefault("ok", comp.run(start=True, max_wall_s=120)))
-        th.start()
-        th.join(timeout=150)
-        assert not th.is_alive()
-    assert result["ok"]
+        done = run_companion(comp, max_wall_s=120)
+    assert done
     assert comp.output.out.esc_status_received > 0 and not comp.link.esc_reporting  # no ESC_INFO came
     [dec] = comp.esc.decisions
     assert (dec.esc, dec.state) == (1, "failed") and 8.0 < dec.t <= 10.0

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from companion.bench.identified import fly_identification
 from companion.cli import main as cli_main
 from companion.config import load_vehicle
 from companion.core.vehicle import VehicleParams
@@ -166,38 +167,12 @@ def test_command_scale_over_udp_against_the_sitl(tmp_path, capsys):
     axis); the companion flies it with the paper's model and full scale (RC override, 1 us steps) and records
     a tlog; identify,
     anchored on the known masses, finds k within 3 % and the damping within 5 %."""
-    import threading
-
-    from companion.app.config import GcsConfig
-    from companion.config import load_controller, load_mission
-    from companion.core.autopilot import Autopilot
-    from companion.runlog import load_dt_model
-    from companion.runtime import Companion, CompanionConfig
-    from sitl.scenario import load_scenario
-    from sitl.vehicle import SitlOptions, SitlVehicle
-
     k = np.random.default_rng(SEED + 2).uniform(0.75, 1.25, 4)
     truth = draw_vehicle(SEED + 2, tmp_path / "plant.toml", scale=k)
-    plant, paper = load_vehicle(str(tmp_path / "plant.toml")), load_vehicle()
-    mission = load_mission("identify")
-    ctrl = load_controller("nn1")
-    ap = Autopilot(load_dt_model("nn1", paper), paper, ctrl.nmpc, mission, ctrl.observer_gain, ctrl.observer_bound)
-    start = np.r_[mission.start_position, mission.start_yaw, 0.0, 0.0, 0.0, 0.0]
-    vehicle = SitlVehicle(plant, load_scenario("nominal"), SitlOptions(bind=("127.0.0.1", 0), lockstep=True,
-                                                                       initial=start))
-    th = threading.Thread(target=vehicle.run, daemon=True)
-    th.start()
-    try:
-        # Without dither (run --no-dither, as docs/own-vehicle.md says to fly it): the logged command is
-        # the one applied. With it the yaw scale comes out 3.0 % off, inside its +-3.4 % interval.
-        comp = Companion(CompanionConfig(vehicle_address=vehicle.ep.address, lockstep=True, dither=False,
-                                         gcs=GcsConfig(enabled=False)), ap, paper.full_scale_array,
-                         tlog_path=tmp_path / "flight.tlog")
-        done = comp.run(start=True, max_wall_s=240)
-    finally:
-        vehicle.stop()
-        th.join(timeout=5)
-    assert done
+    paper = load_vehicle()
+    # Without dither (run --no-dither, as docs/own-vehicle.md says to fly it): the logged command is the one
+    # applied. With it the yaw scale comes out 3.0 % off, inside its +-3.4 % interval.
+    assert fly_identification(tmp_path / "plant.toml", tmp_path / "flight.tlog", max_wall_s=240)
     known = ",".join(f"{m}={truth[m]!r}" for m in MASS)
     out = tmp_path / "identified.toml"
     assert cli_main(["identify", str(tmp_path / "flight.tlog"), "--out", str(out), "--known", known]) == 0

@@ -24,6 +24,7 @@ from companion.core.thrustmap import ThrustMap
 from companion.core.vehicle import VehicleParams
 from companion.link import thrust
 from companion.link.output import ManualControlOutput, RcOverrideOutput
+from tests.sitl_helpers import CapturedEndpoint
 
 #: SIM_Submarine.cpp vectored_thrusters: motor, roll, pitch, yaw, throttle, forward, lateral
 SIM_VECTORED = ((0, 0, 0, 1.0, 0, -1.0, 1.0), (1, 0, 0, -1.0, 0, -1.0, -1.0), (2, 0, 0, -1.0, 0, 1.0, 1.0),
@@ -189,27 +190,16 @@ def test_rc_override_makes_the_force_through_ardusub(sub, speed):
     assert worst_table > 0.2  # 20 % of a limit off somewhere with the per-axis inverse
 
 
-class _Capture:
-    def __init__(self) -> None:
-        from pymavlink.dialects.v20 import ardupilotmega as mavlink2
-
-        self.encoder = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
-        self.sent: list = []
-
-    def send(self, msg) -> None:
-        self.sent.append(msg)
-
-
 def test_the_outputs_send_the_mixers_inputs(sub):
     """RC override and MANUAL_CONTROL (ArduSub's joystick gain 0.5) carry the solved inputs; over
     MANUAL_CONTROL the solve stays within the gain, so what is out of reach there is the nearest."""
     m = sub.thrust_map
     tau = np.array([30.0, -5.0, 20.0, 3.0])
-    rc = RcOverrideOutput(_Capture(), (1, 1), m, dither=False)
+    rc = RcOverrideOutput(CapturedEndpoint(), (1, 1), m, dither=False)
     rc.send(tau)
     chans = [getattr(rc.ep.sent[-1], f"chan{i}_raw") for i in range(1, 19)]
     assert chans == thrust.to_rc_channels(m.mixer.demand(tau))
-    mc = ManualControlOutput(_Capture(), (1, 1), m, dither=False, gain=0.5)
+    mc = ManualControlOutput(CapturedEndpoint(), (1, 1), m, dither=False, gain=0.5)
     big = np.array([50.0, 8.0, 50.0, 4.5])  # beyond reach at half the inputs
     mc.send(big)
     msg = mc.ep.sent[-1]

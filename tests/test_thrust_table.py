@@ -17,6 +17,7 @@ from companion.core.thrustmap import TableError, ThrustMap, check_table
 from companion.core.vehicle import VehicleParams
 from companion.link import thrust
 from companion.link.output import ManualControlOutput, RcOverrideOutput, transport
+from tests.sitl_helpers import CapturedEndpoint
 
 TABLE_VEHICLES = ("bluerov2-heavy", "ardusub-sitl")
 
@@ -120,19 +121,6 @@ def test_shipped_tables_reach_the_limits_and_every_encoding_makes_the_force(name
     assert np.all(np.abs(made - tau) > 2 * thrust.encoding_by_name("rc_override").step(tables))
 
 
-class _Capture:
-    """An Endpoint's encoder and send, keeping the messages (no socket: the wire format is pymavlink's)."""
-
-    def __init__(self) -> None:
-        from pymavlink.dialects.v20 import ardupilotmega as mavlink2
-
-        self.encoder = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
-        self.sent: list = []
-
-    def send(self, msg) -> None:
-        self.sent.append(msg)
-
-
 @pytest.mark.parametrize("name", TABLE_VEHICLES)
 @pytest.mark.parametrize("gain", [1.0, 0.5])
 def test_what_the_sitl_decodes_is_the_force_the_companion_meant(name, gain):
@@ -143,7 +131,7 @@ def test_what_the_sitl_decodes_is_the_force_the_companion_meant(name, gain):
     lim = p.thrust_limit_array
     rng = np.random.default_rng(11)
     for cls in (RcOverrideOutput, ManualControlOutput):
-        ep = _Capture()
+        ep = CapturedEndpoint()
         out = cls(ep, (1, 1), m, dither=False) if cls is RcOverrideOutput else cls(ep, (1, 1), m, False, gain)
         for tau in rng.uniform(-lim, lim, size=(40, 4)):
             out.send(tau)

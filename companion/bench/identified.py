@@ -25,7 +25,6 @@ import argparse
 import json
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -33,7 +32,13 @@ from typing import Any
 MODELS = ("nn1", "nn2")
 
 
-def _identify_flight(vehicle: Path, tlog: Path) -> None:
+def fly_identification(vehicle: Path, tlog: Path, max_wall_s: float = 600.0) -> bool:
+    """Fly config/missions/identify.toml against the SITL running ``vehicle`` (a vehicle file), over UDP on
+    loopback in lockstep, with the paper's NN-1 and full scale and without dither (``run --no-dither``: the
+    logged command is the one applied); the companion's tlog goes to ``tlog``. True if the mission completed
+    within ``max_wall_s``."""
+    import threading
+
     import numpy as np
 
     from companion.app.config import GcsConfig
@@ -55,14 +60,18 @@ def _identify_flight(vehicle: Path, tlog: Path) -> None:
     th.start()
     try:
         comp = Companion(CompanionConfig(vehicle_address=sitl.ep.address, lockstep=True, dither=False,
-                                         gcs=GcsConfig(enabled=False)), ap, paper.full_scale_array,
-                         tlog_path=tlog.with_suffix(".part"))
-        if not comp.run(start=True, max_wall_s=1800):
-            raise SystemExit("the identification flight did not complete")
+                                         gcs=GcsConfig(enabled=False)), ap, paper.full_scale_array, tlog_path=tlog)
+        return bool(comp.run(start=True, max_wall_s=max_wall_s))
     finally:
         sitl.stop()
         th.join(timeout=5)
-    tlog.with_suffix(".part").replace(tlog)
+
+
+def _identify_flight(vehicle: Path, tlog: Path) -> None:
+    part = tlog.with_suffix(".part")  # the tlog only once the flight is whole (a rerun flies it again)
+    if not fly_identification(vehicle, part, max_wall_s=1800):
+        raise SystemExit("the identification flight did not complete")
+    part.replace(tlog)
 
 
 def _companion(*args: str) -> str:

@@ -334,29 +334,27 @@ class ThrusterFaultDetector:
                 P[0] = 0.0
                 for i, r in enumerate(rows):
                     np.add(P[i], _products(r[0], r[1:5], r[5:9], r[9:13]), out=P[i + 1])
-        if self._end == 0:
+        end = self._end
+        if end == 0:  # a window begins: its times from its first row, its sums from zero
             self._t0 = t
+            P[0] = 0.0
         tr = t - self._t0
         rows.append((tr, *uu, *aa, *pp))
-        end = self._end
-        if end == 0:
-            P[0] = 0.0
         np.add(P[end], _products(tr, uu, aa, pp), out=P[end + 1])
-        self._end += 1
-        self._n = min(self._n + 1, self.n_window)
+        self._end = end = end + 1
+        self._n = n = min(self._n + 1, self.n_window)
+        st = self.settings
         gap_run = self._gap_run
-        e_failed = self.settings.eta_failed
+        e_failed = st.eta_failed
         for i, ui, ai, pi, (sat, bnd) in zip(range(4), uu, aa, pp, self._gap_consts):
             # Saturated: the command without the dither (which takes it off the limit every other tick); eta
             # at most (a sgn(u) + bound) / |u| whatever the disturbance within its bound: below eta_failed.
             gap_run[i] = gap_run[i] + 1 if abs(ui - pi) >= sat and (ai * ui + bnd * abs(ui)) < e_failed * ui * ui else 0
-        n = self._n
-        if n < self.settings.min_samples:
+        if n < st.min_samples:
             return []
-        end = self._end
         iv = self._iv_any
-        # The long fit (degraded, recovered: decisions that are not urgent) every LONG_EVERY_S; the
-        # short one (a failure) every tick.
+        # The short fit (a failure) and the decisions every fit_every ticks; the long fit (degraded,
+        # recovered: decisions that are not urgent) every long_every of those.
         self._tick += 1
         if self._tick % self.fit_every and self._long is not None:  # no fit this tick
             return []
@@ -373,13 +371,12 @@ class ThrusterFaultDetector:
         # With a dither, least squares on the command as well: biased on a healthy axis (the command
         # follows the disturbance), but sharp when a failed axis's command runs away.
         short_ls = short_fit
-        suspicious = self.settings.eta_degraded - 0.25
+        suspicious = st.eta_degraded - 0.25
         if iv and any(d and e < suspicious for (_, d), e in zip(self._axis_consts, short_fit[0])):
             short_ls = self._solve(G, k, dof, False)  # only where the dither fit is suspicious
         self.short_fits = list(zip(short_fit[0], short_fit[1], short_ls[0], short_ls[1]))
         out: list[FaultDecision] = []
-        st = self.settings
-        zf, z, e_failed, e_degraded = st.z_failed, st.z, st.eta_failed, st.eta_degraded
+        zf, z, e_degraded = st.z_failed, st.z, st.eta_degraded
         for axis, (es, ss, el, sl), fit in zip(range(4), self.short_fits, self.fits):
             if self.pins[axis] != PIN_AUTO:
                 continue
@@ -397,11 +394,6 @@ class ThrusterFaultDetector:
                 continue
             out += self._axis(t, axis)
         return out
-
-    def _fit(self, lo: int, hi: int, iv: bool):
-        """(eta, se, excitation), each 4 floats, from the window's rows lo .. hi-1 (see _gram, _solve)."""
-        G, dof, _ = self._gram(lo, hi)
-        return self._solve(G, hi - lo, dof, iv)
 
     def _gram(self, lo: int, hi: int):
         """The detrended inner products of the rows lo .. hi-1 per axis, their degrees of freedom, and

@@ -1,6 +1,7 @@
 """A vehicle drawn at random around the paper's, for checking identification and the pipeline after it
 (tests/test_identify.py, ``python -m companion.bench.identified``): each parameter of eq. (3) the
-paper's times U(0.7, 1.3), drawn from a seed; the limits the paper's."""
+paper's times U(0.7, 1.3), drawn from a seed; the limits the paper's (its identification flight against
+the SITL: ``companion.bench.identified.fly_identification``)."""
 
 from __future__ import annotations
 
@@ -39,3 +40,4 @@ def draw_vehicle(seed: int, path: Path, scale: np.ndarray | None = None) -> dict
     truth = {**data["mass"], **data["damping"]["linear"], **data["damping"]["quadratic"], "w_minus_b": w_minus_b}
     truth.update({f"k_{a}": float(k[i]) for i, a in enumerate("xyzn")})
     return truth
+

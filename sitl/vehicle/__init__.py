@@ -2,7 +2,8 @@
 
 What it does, as ArduSub does it (see docs/mavlink.md for the full mapping):
 
-- HEARTBEAT at 1 Hz (wall clock) as MAV_TYPE_SUBMARINE / MAV_AUTOPILOT_INVALID (a vehicle without an autopilot) with ArduSub's
+- HEARTBEAT at 1 Hz (wall clock) as MAV_TYPE_SUBMARINE / MAV_AUTOPILOT_INVALID (a vehicle without an
+  autopilot) with ArduSub's
   mode numbers; arming by MAV_CMD_COMPONENT_ARM_DISARM (param1 1 arms, 0 disarms, anything else is
   UNSUPPORTED, as ArduSub answers it), modes by MAV_CMD_DO_SET_MODE or SET_MODE (custom modes only),
   each answered by COMMAND_ACK. Only MANUAL (19) is simulated: its thrust path is direct.
