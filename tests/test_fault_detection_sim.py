@@ -73,3 +73,68 @@ def test_the_dither_on_a_failed_axis_does_not_reach_the_observer():
 
     plain, dithered = jitter(None), jitter(True)
     assert dithered < 1.2 * plain, (dithered, plain)
+
+
+def test_a_command_at_its_limit_keeps_the_whole_dither():
+    """NN-2's dither is the instrument of its failure test; a failure drives the command to its limit
+    (the controller winds up against the thrust it lost), where a dither outside the box would be cut to
+    one side (+3 / -0.5 N on sway). The solver keeps the dither's room: every command sent is within the
+    limits and carries the whole dither, at the limit too."""
+    import numpy as np
+
+    from companion.config import load_controller, load_mission, load_vehicle
+    from companion.core.autopilot import Autopilot
+    from companion.fault_config import make_detector
+    from companion.sim import load_dt_model
+
+    params = load_vehicle()
+    ctrl = load_controller("nn2")
+    mission = load_mission("paper")
+    model = load_dt_model("nn2", params)
+    ap = Autopilot(model, params, ctrl.nmpc, mission, ctrl.observer_gain, ctrl.observer_bound)
+    det = make_detector(None, params, ctrl.observer_bound, model.T, "nn2")
+    ap.attach_detector(det)
+    amp, lim = det.dither_amplitude, params.thrust_limit_array
+    assert amp[1] > 0.0
+    x = np.zeros(8)
+    x[:3] = mission.start_position
+    x[3] = mission.start_yaw
+    x[1] += 6.0  # 6 m east of the mission's start: sway to its limit
+    at_limit = 0
+    for k in range(12):
+        out = ap.tick(k * model.T, x)
+        sent, planned = out.tau, out.result.tau
+        assert np.all(np.abs(sent) <= lim + 1e-9), (sent, lim)
+        np.testing.assert_allclose(np.abs(sent - planned), amp, atol=1e-9)
+        at_limit += abs(planned[1]) + amp[1] >= 0.97 * lim[1]
+    assert at_limit >= 6  # the case this is about: the planned sway at the box's edge
+
+
+def test_the_dither_room_is_checked_where_it_is_set():
+    """A headroom outside [0, tau_max) is refused by the solver, and a dither that leaves no room in an
+    axis's box is refused when the detector is attached (not at the first tick's solve)."""
+    import dataclasses
+
+    import numpy as np
+
+    from companion.config import load_controller, load_mission, load_vehicle
+    from companion.core.autopilot import Autopilot
+    from companion.core.faults import ThrusterFaultDetector
+    from companion.core.nmpc import NNSQP
+    from companion.fault_config import load_detector_settings
+    from companion.sim import load_dt_model
+
+    params = load_vehicle()
+    ctrl = load_controller("nn2")
+    model = load_dt_model("nn2", params)
+    mpc = NNSQP(model, params, ctrl.nmpc)
+    box = params.thrust_limit_array * (1.0 - ctrl.nmpc.input_margin)
+    for bad in ([-1.0, 0, 0, 0], [0, 0, 0, float("nan")], [0, box[1], 0, 0], [1.0, 2.0]):
+        with pytest.raises(ValueError, match="headroom"):
+            mpc.set_headroom(np.array(bad, dtype=float))
+    mpc.set_headroom(np.array([0.0, box[1] - 1e-6, 0.0, 0.0]))
+    settings = dataclasses.replace(load_detector_settings(model="nn2")[1], dither=(2.0, 3.0, 2.0, float(box[3])))
+    det = ThrusterFaultDetector(settings, params.thrust_limit_array, np.asarray(ctrl.observer_bound), model.T)
+    ap = Autopilot(model, params, ctrl.nmpc, load_mission("paper"), ctrl.observer_gain, ctrl.observer_bound)
+    with pytest.raises(ValueError, match="leaves no room"):
+        ap.attach_detector(det)

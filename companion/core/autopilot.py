@@ -81,6 +81,7 @@ class Autopilot:
         self._eta_sent = np.ones(4)  # the efficiency under which the last command went out
         self._dither_sent = np.zeros(4)  # the detector's dither in the last command
         self._dither_untold = np.zeros(4)  # the part of it on failed axes, not told to the observer
+        self._headroom = np.zeros(4)  # the box kept free for the dither (NNSQP.set_headroom), as last set
         self.failed_axes: set[int] = set()
         self._told: set[int] = set()  # failed axes the vehicle reported (ESC) or the caller set
         self._told_eta = np.ones(4)  # degraded axes' shares, as reported
@@ -113,6 +114,10 @@ class Autopilot:
 
     def attach_detector(self, detector: ThrusterFaultDetector) -> None:
         """Find faults from the response too (core/faults.py), once per tick."""
+        box = self.params.thrust_limit_array * (1.0 - self.settings.input_margin)
+        if detector.dithered and np.any(detector.dither_amplitude >= box):
+            raise ValueError(f"the fault detector's dither {detector.dither_amplitude.tolist()} leaves no room in the "
+                             f"thrust box {box.tolist()} (config/faults.toml dither: below each axis's limit)")
         self.detector = detector
 
     def _apply_faults(self) -> None:
@@ -134,6 +139,19 @@ class Autopilot:
                 self.fail_safe = f"thruster {names} failed: mission aborted, neutral thrust"
         else:
             self.fail_safe = None
+
+    def _keep_headroom(self) -> None:
+        """While the detector dithers, the solver's box leaves room for the whole dither: a command at its
+        limit would clip it to one side (+3 / -0.5 N on sway), and the failure it is there to find is what
+        drives the command to the limit (the controller winds up against the thrust it lost)."""
+        want = self._headroom
+        if self.detector is not None and self.detecting and self.detector.dithered:
+            want = self.detector.dither_amplitude
+        elif self._headroom.any():
+            want = np.zeros(4)
+        if want is not self._headroom and hasattr(self.mpc, "set_headroom"):
+            self.mpc.set_headroom(want)
+            self._headroom = want
 
     def _detect(self, t: float) -> list[FaultDecision]:
         """The detector's step on what the observer just measured (the command over the step was
@@ -175,6 +193,9 @@ class Autopilot:
         self.mpc = NNSQP(self.model, self.params, settings)
         if self.failed_axes:
             self.mpc.set_failed_axes(self.failed_axes)
+        if (self.efficiency < 1.0).any():
+            self.mpc.set_efficiency(self.efficiency)
+        self._headroom = np.zeros(4)  # the new solver's: set again at the next tick
 
     def sent(self, t: float, x: np.ndarray | None, tau: np.ndarray) -> None:
         """``tau`` went out in answer to the sample (``t``, ``x``) without a tick's solve (a fallback).
@@ -324,13 +345,14 @@ class Autopilot:
         if t_plan != t:
             ref_now = runner.reference_now(t, float(x[3]))  # what the measured state is compared with
         deadline = None if budget_s is None else t0 + budget_s
+        self._keep_headroom()
         result = self.mpc.solve(x_plan, x_ref, d_hat, runner.kind, u_ref, self.observer.offset, deadline)
         self._record(t, result.tau)
         self.observer.applied(x, result.tau if self.delay <= 0.0 else self._mean_acting(t, t + T))
         # The plan is in the thrust that acts (u = eta tau): a degraded axis is commanded u / eta.
         self._eta_sent = self.efficiency
         tau = result.tau if not (self.efficiency < 1.0).any() else result.tau / self.efficiency
-        if self.detector is not None and self.detecting and self.detector._iv.any():  # noqa: SLF001
+        if self.detector is not None and self.detecting and self.detector.dithered:
             # The detector's dither (core/faults.py), inside the thrust limits; the observer and the
             # delay's history are told what went out.
             lim = self.params.thrust_limit_array

@@ -68,11 +68,16 @@ _ZERO4 = [0.0, 0.0, 0.0, 0.0]
 
 
 def _products(t: float, u, a, p) -> list[float]:
-    """The row's products that the fits' running sums add up (_NPROD of them)."""
-    out = [1.0, t, t * t]
-    for ui, ai, pi in zip(u, a, p):
-        out += (ui, ai, pi, t * ui, t * ai, t * pi, ui * ui, ai * ai, ui * ai, pi * pi, pi * ui, pi * ai)
-    return out
+    """The row's products that the fits' running sums add up (_NPROD of them); written out (a loop over
+    the axes cost a third more, the update runs every tick)."""
+    u0, u1, u2, u3 = u
+    a0, a1, a2, a3 = a
+    p0, p1, p2, p3 = p
+    return [1.0, t, t * t,
+            u0, a0, p0, t * u0, t * a0, t * p0, u0 * u0, a0 * a0, u0 * a0, p0 * p0, p0 * u0, p0 * a0,
+            u1, a1, p1, t * u1, t * a1, t * p1, u1 * u1, a1 * a1, u1 * a1, p1 * p1, p1 * u1, p1 * a1,
+            u2, a2, p2, t * u2, t * a2, t * p2, u2 * u2, a2 * a2, u2 * a2, p2 * p2, p2 * u2, p2 * a2,
+            u3, a3, p3, t * u3, t * a3, t * p3, u3 * u3, a3 * a3, u3 * a3, p3 * p3, p3 * u3, p3 * a3]
 
 #: The long window's fit is made at least this often [s] (its decisions are confirmed over seconds anyway);
 #: by default every window_s / 15 (the window moves by a fifteenth of itself between fits), at most this.
@@ -251,6 +256,11 @@ class ThrusterFaultDetector:
         self._iv_any = bool(self._iv.any())
         self._iv_list = self._iv.tolist()
         self._axis_consts = list(zip(self.limit.tolist(), self._iv.tolist()))  # (limit, dithered) per axis
+
+    @property
+    def dithered(self) -> bool:
+        """Whether any axis is dithered (the caller adds :meth:`dither` to its command and keeps room for it)."""
+        return self._iv_any
 
     # ----- pins ------------------------------------------------------------------------------
     def pin(self, axis: int, mode: int, t: float) -> list[FaultDecision]:

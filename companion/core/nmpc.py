@@ -171,9 +171,12 @@ class NNSQP:
         self.q = np.asarray(settings.q_diag, dtype=float)
         self._failed: frozenset[int] = frozenset()
         self._pending_failed: frozenset[int] | None = None
-        self._tau_max_full = self.tau_max
+        self._tau_max_base = self.tau_max  # the box before the headroom and the efficiency
+        self._tau_max_full = self.tau_max  # less the headroom (set_headroom)
         self._limit_full = self._tau_limit
+        self._eta = np.ones(4)
         self._pending_efficiency: np.ndarray | None = None
+        self._pending_headroom: np.ndarray | None = None
         self._plan: np.ndarray | None = None  # full (N, 4) tau plan of the last tick
         self._workspaces: dict[tuple, _Workspace] = {}
 
@@ -197,6 +200,16 @@ class NNSQP:
         if eta.shape != (4,) or not np.all((eta > 0.0) & (eta <= 1.0)):
             raise ValueError(f"efficiency must be 4 values in (0, 1], got {eta.tolist()}")
         self._pending_efficiency = eta.copy()
+
+    def set_headroom(self, headroom: np.ndarray) -> None:
+        """Keep ``headroom`` (4,) [N, N, N, N m] of each axis's box free, from the next tick on, for what the
+        caller adds to the command after the solve (the fault detector's dither, core/faults.py: whole
+        only where the command leaves room for it): the box is (tau_max - headroom) * eta. Zeros: none."""
+        h = np.asarray(headroom, dtype=float)
+        if h.shape != (4,) or not np.all(np.isfinite(h) & (h >= 0.0) & (h < self._tau_max_base)):
+            raise ValueError(f"headroom must be 4 values in [0, tau_max), tau_max {self._tau_max_base.tolist()}, "
+                             f"got {h.tolist()}")
+        self._pending_headroom = h.copy()
 
     def reset(self) -> None:
         """Forget the warm start (the next tick starts from a feasible initial sequence)."""
@@ -243,8 +256,13 @@ class NNSQP:
         if self._pending_failed is not None:  # mode switches happen at a tick boundary
             self._failed, self._pending_failed = self._pending_failed, None
             self.v_max = self._v_max_under if self._failed else self._v_max_full
-        if self._pending_efficiency is not None:
-            eta, self._pending_efficiency = self._pending_efficiency, None
+        if self._pending_efficiency is not None or self._pending_headroom is not None:
+            if self._pending_efficiency is not None:
+                self._eta, self._pending_efficiency = self._pending_efficiency, None
+            if self._pending_headroom is not None:
+                self._tau_max_full = self._tau_max_base - self._pending_headroom
+                self._pending_headroom = None
+            eta = self._eta
             self.tau_max, self._tau_limit = self._tau_max_full * eta, self._limit_full * eta
             if self._plan is not None:
                 self._plan = _clip(self._plan, self.tau_max)
