@@ -138,3 +138,35 @@ def test_the_dither_room_is_checked_where_it_is_set():
     ap = Autopilot(model, params, ctrl.nmpc, load_mission("paper"), ctrl.observer_gain, ctrl.observer_bound)
     with pytest.raises(ValueError, match="leaves no room"):
         ap.attach_detector(det)
+
+
+def test_new_controller_settings_keep_the_faults_and_the_dither_room():
+    """reconfigure (a parameter that changes the horizon, say) makes a new solver: it keeps a degraded
+    axis's efficiency, the failed axes and the detector's dither room."""
+    import dataclasses
+
+    import numpy as np
+
+    from companion.config import load_controller, load_mission, load_vehicle
+    from companion.core.autopilot import Autopilot
+    from companion.fault_config import make_detector
+    from companion.sim import load_dt_model
+
+    params = load_vehicle()
+    ctrl = load_controller("nn2")
+    mission = load_mission("paper")
+    model = load_dt_model("nn2", params)
+    ap = Autopilot(model, params, ctrl.nmpc, mission, ctrl.observer_gain, ctrl.observer_bound)
+    det = make_detector(None, params, ctrl.observer_bound, model.T, "nn2")
+    ap.attach_detector(det)
+    ap.set_efficiency(np.array([1.0, 0.5, 1.0, 1.0]))
+    x = np.zeros(8)
+    x[:3] = mission.start_position
+    x[3] = mission.start_yaw
+    ap.tick(0.0, x)
+    before = ap.mpc.tau_max.copy()
+    box = params.thrust_limit_array * (1.0 - ctrl.nmpc.input_margin)
+    np.testing.assert_allclose(before, (box - det.dither_amplitude) * [1.0, 0.5, 1.0, 1.0])
+    ap.reconfigure(dataclasses.replace(ctrl.nmpc, horizon=ctrl.nmpc.horizon + 2))
+    ap.tick(model.T, x)
+    np.testing.assert_allclose(ap.mpc.tau_max, before)
