@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.config import config_file, read_toml
+from companion.core.escstate import EscSettings
 from companion.core.faults import DITHER_SEQUENCES, DetectorSettings, ThrusterFaultDetector
 from companion.core.schema import ConfigError, Section
 from companion.core.vehicle import VehicleParams
@@ -19,8 +20,29 @@ MODES = {"off": 0, "on": 1, "auto": 2}
 def load_detector_settings(path: str | Path | None = None, model: str | None = None) -> tuple[int, DetectorSettings]:
     """(mode, settings) from ``[detector]`` with ``[models.MODEL]`` on top (mode: :data:`MODES`' number); a
     bad key or value is a ConfigError naming it."""
+    mode, settings, _ = load_fault_settings(path, model)
+    return mode, settings
+
+
+def load_esc_settings(path: str | Path | None = None) -> EscSettings:
+    """The ESC telemetry's thresholds (core/escstate.py) from ``[esc]`` (optional: the defaults); the
+    whole file is checked, as :func:`load_detector_settings` checks it."""
+    return load_fault_settings(path)[2]
+
+
+def load_fault_settings(path: str | Path | None = None,
+                        model: str | None = None) -> tuple[int, DetectorSettings, EscSettings]:
+    """config/faults.toml whole: (FLT_DETECT's default, the detector's settings for ``model``, the ESC
+    telemetry's thresholds); a bad or unknown key anywhere in it is a ConfigError naming file and key."""
     path = Path(path) if path is not None else config_file("faults.toml")
     root = Section(read_toml(path), str(path))
+    esc = root.section("esc", optional=True)
+    esc_fields = {f.name: esc.number(f.name, f.default, nonnegative=True) for f in dataclasses.fields(EscSettings)}
+    esc.done()
+    try:
+        esc_settings = EscSettings(**esc_fields)
+    except ValueError as exc:
+        raise ConfigError(str(path), "esc", str(exc)) from None
     sec = root.section("detector")
     mode = MODES[sec.string("mode", "auto", choices=tuple(MODES))]
     fields = _fields(sec, {})
@@ -38,7 +60,7 @@ def load_detector_settings(path: str | Path | None = None, model: str | None = N
         settings = DetectorSettings(**fields)
     except ValueError as exc:
         raise ConfigError(str(path), "detector", str(exc)) from None
-    return mode, settings
+    return mode, settings, esc_settings
 
 
 def _fields(sec: Section, base: dict) -> dict:

@@ -109,11 +109,11 @@ def run_companion(
                                        channel=can_channel or cfg.can.channel))
     bound, capped = observer_bound(ctrl.observer_bound, model_file)
     ap = Autopilot(dt_model, params, ctrl.nmpc, mis, ctrl.observer_gain, bound)
-    from companion.fault_config import load_detector_settings, make_detector
+    from companion.fault_config import load_fault_settings, make_detector
     from companion.runlog import controller_key
 
     key = controller_key(model, model_file)
-    detect_mode, detect_settings = load_detector_settings(model=key)
+    detect_mode, detect_settings, esc_settings = load_fault_settings(model=key)
     ap.attach_detector(make_detector(detect_settings, params, bound, dt_model.T, key))
     ap.detector_mode = detect_mode  # FLT_DETECT's default
     rows = CompactLog()
@@ -140,7 +140,7 @@ def run_companion(
 
     cfg, probed_s = resolve(cfg, vehicle_timeout_s, note=None if quiet else say)  # profile "auto": from the heartbeat
     comp = Companion(cfg, ap, params.thrust_map, log=log, progress=progress, tlog_path=tlog_path,
-                     missions=missions, mission_file=mission_file)
+                     missions=missions, mission_file=mission_file, esc_settings=esc_settings)
     for text in ctrl.notes:  # what the controller's file asked for and could not have (hpipm absent)
         comp.statustext(text, mav.MAV_SEVERITY_WARNING)
     if not quiet:

@@ -51,7 +51,7 @@ from companion.app.supervisor import (
 from companion.app.telemetry import Telemetry
 from companion.app.vehicle import VehicleLink
 from companion.core.autopilot import Autopilot
-from companion.core.escstate import EscState
+from companion.core.escstate import EscSettings, EscState
 from companion.core.mission import Mission
 from companion.core.plan import MissionItem, Origin, PlanLimits
 from companion.core.schema import ConfigError
@@ -116,11 +116,12 @@ class Companion(Requests, ControlLoop):
         tlog_path: record both links, both directions, to this .tlog.
         missions: the config's missions by name (selectable for AUTO with MIS_FILE).
         mission_file: the MIS_FILE default (0: the uploaded mission).
+        esc_settings: the ESC telemetry's thresholds (config/faults.toml ``[esc]``; None: the defaults).
     """
 
     def __init__(self, cfg: CompanionConfig, autopilot: Autopilot, full_scale: np.ndarray,
                  log=None, progress=None, tlog_path=None, missions: dict[str, Mission] | None = None,
-                 mission_file: int = 0) -> None:
+                 mission_file: int = 0, esc_settings: EscSettings | None = None) -> None:
         self.cfg = cfg
         self.ap = autopilot
         self.T = autopilot.model.T
@@ -172,7 +173,7 @@ class Companion(Requests, ControlLoop):
                                 if self.onboard else None)
         #: The motors' health from ESC telemetry (core/escstate.py): ESC_TELEMETRY_* on the vehicle link,
         #: esc.Status on a CAN output; the control loop feeds it and acts on its decisions.
-        self.esc = EscState(autopilot.params.motor_table)
+        self.esc = EscState(autopilot.params.motor_table, esc_settings)
         self.link.esc_indices = self.esc.table.esc
         self._esc_eta = np.ones(4)  # the efficiency the telemetry last told the autopilot
         self._hook_esc_telemetry()

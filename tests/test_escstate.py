@@ -189,3 +189,28 @@ def test_eta_is_a_share_and_falls_with_each_failure(case, k):
     worse = healthy.copy()
     worse[k % len(m)] = False
     assert np.all(eta_of(m, worse) <= eta + 1e-12)
+
+
+def test_the_thresholds_are_config_faults_toml_esc(tmp_path):
+    """[esc] in config/faults.toml sets the thresholds (a slower ESC, a motor that idles higher); the
+    shipped file loads, a bad or unknown key is an error naming it, and the threshold is the one used."""
+    from companion.core.schema import ConfigError
+    from companion.fault_config import load_esc_settings, load_fault_settings
+
+    shipped = load_esc_settings()
+    assert shipped == load_fault_settings(model="nn2")[2]
+    f = tmp_path / "faults.toml"
+    f.write_text("[detector]\n[esc]\nrpm_min = 1500\nconfirm_s = 1.0\n")
+    mine = load_esc_settings(f)
+    assert (mine.rpm_min, mine.confirm_s, mine.stale_s) == (1500.0, 1.0, EscSettings().stale_s)
+    for text, key in (("rpm_mn = 3", "esc.rpm_mn"), ("stale_s = -1", "esc.stale_s"), ("command_min = 2", "esc"),
+                      ('spinup_s = "fast"', "esc.spinup_s")):
+        f.write_text(f"[detector]\n[esc]\n{text}\n")
+        with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+            load_esc_settings(f)
+    # A motor turning at 1000 rpm where it should make 2000: healthy by the default 100 rpm, failed by 1500.
+    demand = [0.0, 0.4, 0.0, 0.0]
+    for settings_, failed in ((EscSettings(), False), (mine, True)):
+        s = EscState(ThrusterTable.identity(), settings_)
+        decs = _fly(s, 0.0, 4.0, demand, lambda t, e, o: 1000.0 if e == 1 else _rpm(o))
+        assert (s.failed_axes() == frozenset({1})) is failed, decs

@@ -273,27 +273,27 @@ def test_a_doublet_dither_gives_no_net_impulse_and_is_still_the_instrument():
     assert det.state == [HEALTHY] * 4
 
 
+@pytest.mark.parametrize("every", [0.5, 0.75])
 @pytest.mark.parametrize("dither", [(0.0, 0.0, 0.0, 0.0), (2.0, 3.0, 2.0, 1.0)])
-def test_fitting_every_other_tick_decides_as_fitting_every_tick_within_one_tick(dither):
-    """NN-2's step (0.25 s) with the fits every 0.5 s (the default) against every tick: the same decisions,
-    each within one tick (the confirmation spans confirm_s of fits, the last one's time counted), with
-    and without a dither."""
+def test_fitting_every_few_ticks_decides_as_fitting_every_tick_within_one_fit(dither, every):
+    """NN-2's step (0.25 s) with the fits every 0.5 s (the default) or 0.75 s (NN-2's, config/faults.toml)
+    against every tick: the same decisions, each within the ticks between two fits (the confirmation spans
+    confirm_s of fits, the last one's time counted), with and without a dither."""
     eta = np.ones(4)
     eta[1] = 0.0
     got = {}
-    for every in (0.0, 0.5):
-        det = ThrusterFaultDetector(DetectorSettings(dither=dither, fit_every_s=every), LIMIT, BOUND, 0.25)
-        assert det.fit_every == (1 if every == 0.0 else 2)
+    for rate in (0.0, every):
+        det = ThrusterFaultDetector(DetectorSettings(dither=dither, fit_every_s=rate), LIMIT, BOUND, 0.25)
+        assert det.fit_every == (1 if rate == 0.0 else round(every / 0.25))
         assert det.n_confirm * det.fit_every * det.T == pytest.approx(det.settings.confirm_s)
         on = any(dither)
-        got[every] = (_feed(det, np.ones(4), 60.0, seed=5, dithered=on)
-                      + _feed(det, eta, 60.0, t0=60.0, seed=6, u_scale=1.0, dithered=on))
-    every_tick, every_other = got[0.0], got[0.5]
+        got[rate] = (_feed(det, np.ones(4), 60.0, seed=5, dithered=on)
+                     + _feed(det, eta, 60.0, t0=60.0, seed=6, u_scale=1.0, dithered=on))
+    every_tick, fewer = got[0.0], got[every]
     assert [d.axis for d in every_tick if d.state == FAILED] == [1]
-    assert [(d.axis, d.state) for d in every_other] == [(d.axis, d.state) for d in every_tick]
-    for a, b in zip(every_tick, every_other):
-        assert abs(b.t - a.t) <= 0.25 + 1e-9, (a, b)
-
+    assert [(d.axis, d.state) for d in fewer] == [(d.axis, d.state) for d in every_tick]
+    for a, b in zip(every_tick, fewer):
+        assert abs(b.t - a.t) <= every - 0.25 + 1e-9, (a, b)
 
 
 def _saturated(det: ThrusterFaultDetector, eta: float, t0: float, seconds: float, d: np.ndarray, seed: int):

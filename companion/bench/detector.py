@@ -244,9 +244,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", type=Path, default=Path("runs/detector"))
     p.add_argument("--cost", action="store_true", help="only the detector's cost per tick (JSON), then exit")
+    p.add_argument("--repeat", type=int, default=3,
+                   help="--cost: flights with and without the detector, each (default 3; the CPU share moves by "
+                        "about 0.5 %% between sets of 3 on a busy machine)")
     args = p.parse_args(argv)
     if args.cost:
-        print(json.dumps(cost(tuple(args.models.split(","))), indent=1))
+        if args.repeat < 1:
+            p.error("--repeat must be >= 1")
+        print(json.dumps(cost(tuple(args.models.split(",")), repeat=args.repeat), indent=1))
         return 0
     if not 1 <= args.seeds <= len(SEEDS):
         p.error(f"--seeds must be in 1..{len(SEEDS)}")
