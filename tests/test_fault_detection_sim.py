@@ -170,3 +170,34 @@ def test_new_controller_settings_keep_the_faults_and_the_dither_room():
     ap.reconfigure(dataclasses.replace(ctrl.nmpc, horizon=ctrl.nmpc.horizon + 2))
     ap.tick(model.T, x)
     np.testing.assert_allclose(ap.mpc.tau_max, before)
+
+
+def test_a_thruster_pinned_healthy_overrides_the_esc_reports_too():
+    """FLT_PIN_* 2 is the operator's word: an axis the ESC telemetry reports failed or weakened (a motor
+    whose telemetry is wrong) is flown as healthy while pinned, and as reported again once unpinned;
+    pinned failed, it is failed whatever the reports say."""
+    import numpy as np
+
+    from companion.config import load_controller, load_mission, load_vehicle
+    from companion.core.autopilot import Autopilot
+    from companion.core.faults import PIN_AUTO, PIN_FAILED, PIN_HEALTHY
+    from companion.fault_config import make_detector
+    from companion.sim import load_dt_model
+
+    params = load_vehicle()
+    ctrl = load_controller("nn1")
+    model = load_dt_model("nn1", params)
+    ap = Autopilot(model, params, ctrl.nmpc, load_mission("paper"), ctrl.observer_gain, ctrl.observer_bound)
+    ap.attach_detector(make_detector(None, params, ctrl.observer_bound, model.T, "nn1"))
+    ap.set_failed_axes({1})  # the ESCs: sway's motor stopped
+    ap.set_efficiency(np.array([1.0, 1.0, 0.6, 1.0]))  # and heave's weak
+    assert ap.failed_axes == {1} and ap.efficiency[2] == 0.6
+    ap.pin_thruster(10.0, 1, PIN_HEALTHY)
+    ap.pin_thruster(10.0, 2, PIN_HEALTHY)
+    assert ap.failed_axes == set() and np.all(ap.efficiency == 1.0)
+    ap.pin_thruster(20.0, 1, PIN_AUTO)
+    ap.pin_thruster(20.0, 2, PIN_AUTO)
+    assert ap.failed_axes == {1} and ap.efficiency[2] == 0.6
+    ap.set_failed_axes(set())
+    ap.pin_thruster(30.0, 1, PIN_FAILED)
+    assert ap.failed_axes == {1}

@@ -25,7 +25,7 @@ import numpy as np
 from companion.core.dtmodel import DTModel
 from companion.core.dynamics import Dynamics
 from companion.core.estimation import InputDisturbanceObserver
-from companion.core.faults import AXIS_NAMES, FaultDecision, ThrusterFaultDetector
+from companion.core.faults import AXIS_NAMES, PIN_AUTO, PIN_HEALTHY, FaultDecision, ThrusterFaultDetector
 from companion.core.guidance import underactuated_headings
 from companion.core.integrators import rk4_step
 from companion.core.mission import Mission, MissionRunner, PhaseEvent
@@ -122,12 +122,16 @@ class Autopilot:
 
     def _apply_faults(self) -> None:
         found = self.detector.failed_axes if self.detector is not None else frozenset()
-        failed = self._told | set(found)
+        # An axis pinned healthy (FLT_PIN_* 2) is the operator's word over the detector's and over the
+        # ESC reports' (a motor whose telemetry is wrong); pinned failed, the detector holds it failed.
+        pins = self.detector.pins if self.detector is not None else [PIN_AUTO] * 4
+        overridden = np.array([p == PIN_HEALTHY for p in pins])
+        failed = {a for a in self._told if not overridden[a]} | set(found)
         if failed != self.failed_axes:
             self.failed_axes = failed
             self.mpc.set_failed_axes(failed)
         eta = self.detector.efficiency() if self.detector is not None else np.ones(4)
-        eta = np.where(self._told_eta < 1.0, self._told_eta, eta)
+        eta = np.where((self._told_eta < 1.0) & ~overridden, self._told_eta, eta)
         eta[sorted(failed)] = 1.0
         if not np.array_equal(eta, self.efficiency):
             self.efficiency = eta
