@@ -4,12 +4,36 @@ tuned on (tuned on 7 and 11)."""
 
 from __future__ import annotations
 
+import dataclasses
+
+import numpy as np
 import pytest
 
-from companion.core.faults import DEGRADED, FAILED
-from companion.sim import parse_fault, simulate
+from companion.config import load_controller, load_mission, load_vehicle
+from companion.core.autopilot import Autopilot
+from companion.core.faults import DEGRADED, FAILED, PIN_AUTO, PIN_FAILED, PIN_HEALTHY, ThrusterFaultDetector
+from companion.core.nmpc import NNSQP
+from companion.fault_config import load_detector_settings, make_detector
+from companion.sim import load_dt_model, parse_fault, simulate
 
 SEED = 23
+
+
+def _autopilot(model_name: str, detector: bool = True):
+    """The paper vehicle's autopilot for ``model_name`` on the paper mission, with the shipped detector
+    attached; (autopilot, its detector or None, the mission's start state)."""
+    params = load_vehicle()
+    ctrl = load_controller(model_name)
+    mission = load_mission("paper")
+    model = load_dt_model(model_name, params)
+    ap = Autopilot(model, params, ctrl.nmpc, mission, ctrl.observer_gain, ctrl.observer_bound)
+    det = make_detector(None, params, ctrl.observer_bound, model.T, model_name) if detector else None
+    if det is not None:
+        ap.attach_detector(det)
+    x = np.zeros(8)
+    x[:3] = mission.start_position
+    x[3] = mission.start_yaw
+    return ap, det, x
 
 
 def _decisions(summary, axis):
@@ -62,8 +86,6 @@ def test_the_dither_on_a_failed_axis_does_not_reach_the_observer():
     """NN-2 keeps dithering a failed sway thruster (so that a recovery shows); the thrust missing from
     that dither is not a disturbance: the observer's sway estimate moves tick to tick no more than in
     the same run without the detector (it moved twice as much when the observer was told the dither)."""
-    import numpy as np
-
     def jitter(detector):
         s, log = simulate("nn2", "disturbed", "paper", phases=1, seed=SEED, faults=(parse_fault("Y:failed@40"),),
                           fault_reports=True, detector=detector)
@@ -80,29 +102,13 @@ def test_a_command_at_its_limit_keeps_the_whole_dither():
     (the controller winds up against the thrust it lost), where a dither outside the box would be cut to
     one side (+3 / -0.5 N on sway). The solver keeps the dither's room: every command sent is within the
     limits and carries the whole dither, at the limit too."""
-    import numpy as np
-
-    from companion.config import load_controller, load_mission, load_vehicle
-    from companion.core.autopilot import Autopilot
-    from companion.fault_config import make_detector
-    from companion.sim import load_dt_model
-
-    params = load_vehicle()
-    ctrl = load_controller("nn2")
-    mission = load_mission("paper")
-    model = load_dt_model("nn2", params)
-    ap = Autopilot(model, params, ctrl.nmpc, mission, ctrl.observer_gain, ctrl.observer_bound)
-    det = make_detector(None, params, ctrl.observer_bound, model.T, "nn2")
-    ap.attach_detector(det)
-    amp, lim = det.dither_amplitude, params.thrust_limit_array
+    ap, det, x = _autopilot("nn2")
+    amp, lim = det.dither_amplitude, ap.params.thrust_limit_array
     assert amp[1] > 0.0
-    x = np.zeros(8)
-    x[:3] = mission.start_position
-    x[3] = mission.start_yaw
     x[1] += 6.0  # 6 m east of the mission's start: sway to its limit
     at_limit = 0
     for k in range(12):
-        out = ap.tick(k * model.T, x)
+        out = ap.tick(k * ap.model.T, x)
         sent, planned = out.tau, out.result.tau
         assert np.all(np.abs(sent) <= lim + 1e-9), (sent, lim)
         np.testing.assert_allclose(np.abs(sent - planned), amp, atol=1e-9)
@@ -113,29 +119,16 @@ def test_a_command_at_its_limit_keeps_the_whole_dither():
 def test_the_dither_room_is_checked_where_it_is_set():
     """A headroom outside [0, tau_max) is refused by the solver, and a dither that leaves no room in an
     axis's box is refused when the detector is attached (not at the first tick's solve)."""
-    import dataclasses
-
-    import numpy as np
-
-    from companion.config import load_controller, load_mission, load_vehicle
-    from companion.core.autopilot import Autopilot
-    from companion.core.faults import ThrusterFaultDetector
-    from companion.core.nmpc import NNSQP
-    from companion.fault_config import load_detector_settings
-    from companion.sim import load_dt_model
-
-    params = load_vehicle()
-    ctrl = load_controller("nn2")
-    model = load_dt_model("nn2", params)
-    mpc = NNSQP(model, params, ctrl.nmpc)
-    box = params.thrust_limit_array * (1.0 - ctrl.nmpc.input_margin)
+    ap, _, _ = _autopilot("nn2", detector=False)
+    params, settings = ap.params, ap.settings
+    mpc = NNSQP(ap.model, params, settings)
+    box = params.thrust_limit_array * (1.0 - settings.input_margin)
     for bad in ([-1.0, 0, 0, 0], [0, 0, 0, float("nan")], [0, box[1], 0, 0], [1.0, 2.0]):
         with pytest.raises(ValueError, match="headroom"):
             mpc.set_headroom(np.array(bad, dtype=float))
     mpc.set_headroom(np.array([0.0, box[1] - 1e-6, 0.0, 0.0]))
-    settings = dataclasses.replace(load_detector_settings(model="nn2")[1], dither=(2.0, 3.0, 2.0, float(box[3])))
-    det = ThrusterFaultDetector(settings, params.thrust_limit_array, np.asarray(ctrl.observer_bound), model.T)
-    ap = Autopilot(model, params, ctrl.nmpc, load_mission("paper"), ctrl.observer_gain, ctrl.observer_bound)
+    wide = dataclasses.replace(load_detector_settings(model="nn2")[1], dither=(2.0, 3.0, 2.0, float(box[3])))
+    det = ThrusterFaultDetector(wide, params.thrust_limit_array, ap.observer.bound, ap.model.T)
     with pytest.raises(ValueError, match="leaves no room"):
         ap.attach_detector(det)
 
@@ -143,32 +136,14 @@ def test_the_dither_room_is_checked_where_it_is_set():
 def test_new_controller_settings_keep_the_faults_and_the_dither_room():
     """reconfigure (a parameter that changes the horizon, say) makes a new solver: it keeps a degraded
     axis's efficiency, the failed axes and the detector's dither room."""
-    import dataclasses
-
-    import numpy as np
-
-    from companion.config import load_controller, load_mission, load_vehicle
-    from companion.core.autopilot import Autopilot
-    from companion.fault_config import make_detector
-    from companion.sim import load_dt_model
-
-    params = load_vehicle()
-    ctrl = load_controller("nn2")
-    mission = load_mission("paper")
-    model = load_dt_model("nn2", params)
-    ap = Autopilot(model, params, ctrl.nmpc, mission, ctrl.observer_gain, ctrl.observer_bound)
-    det = make_detector(None, params, ctrl.observer_bound, model.T, "nn2")
-    ap.attach_detector(det)
+    ap, det, x = _autopilot("nn2")
     ap.set_efficiency(np.array([1.0, 0.5, 1.0, 1.0]))
-    x = np.zeros(8)
-    x[:3] = mission.start_position
-    x[3] = mission.start_yaw
     ap.tick(0.0, x)
     before = ap.mpc.tau_max.copy()
-    box = params.thrust_limit_array * (1.0 - ctrl.nmpc.input_margin)
+    box = ap.params.thrust_limit_array * (1.0 - ap.settings.input_margin)
     np.testing.assert_allclose(before, (box - det.dither_amplitude) * [1.0, 0.5, 1.0, 1.0])
-    ap.reconfigure(dataclasses.replace(ctrl.nmpc, horizon=ctrl.nmpc.horizon + 2))
-    ap.tick(model.T, x)
+    ap.reconfigure(dataclasses.replace(ap.settings, horizon=ap.settings.horizon + 2))
+    ap.tick(ap.model.T, x)
     np.testing.assert_allclose(ap.mpc.tau_max, before)
 
 
@@ -176,19 +151,7 @@ def test_a_thruster_pinned_healthy_overrides_the_esc_reports_too():
     """FLT_PIN_* 2 is the operator's word: an axis the ESC telemetry reports failed or weakened (a motor
     whose telemetry is wrong) is flown as healthy while pinned, and as reported again once unpinned;
     pinned failed, it is failed whatever the reports say."""
-    import numpy as np
-
-    from companion.config import load_controller, load_mission, load_vehicle
-    from companion.core.autopilot import Autopilot
-    from companion.core.faults import PIN_AUTO, PIN_FAILED, PIN_HEALTHY
-    from companion.fault_config import make_detector
-    from companion.sim import load_dt_model
-
-    params = load_vehicle()
-    ctrl = load_controller("nn1")
-    model = load_dt_model("nn1", params)
-    ap = Autopilot(model, params, ctrl.nmpc, load_mission("paper"), ctrl.observer_gain, ctrl.observer_bound)
-    ap.attach_detector(make_detector(None, params, ctrl.observer_bound, model.T, "nn1"))
+    ap, _, _ = _autopilot("nn1")
     ap.set_failed_axes({1})  # the ESCs: sway's motor stopped
     ap.set_efficiency(np.array([1.0, 1.0, 0.6, 1.0]))  # and heave's weak
     assert ap.failed_axes == {1} and ap.efficiency[2] == 0.6
