@@ -383,8 +383,20 @@ class Requests:
         self.send_mission_current()
 
     def _report_events(self, out) -> None:
-        """A tick's phase events to the ground station: STATUSTEXT, MISSION_ITEM_REACHED."""
+        """A tick's phase events to the ground station: STATUSTEXT, MISSION_ITEM_REACHED, then
+        MISSION_CURRENT. The new current item is saved before any of them goes out: what the ground
+        station has been told reached is on disk should the process die right after."""
         gcs = self.gcs
+        moved = False
+        if gcs is not None and self.mode == MODE_AUTO:
+            item = self.ap.runner.current_item if self._flying_items else \
+                self.ap.runner.index + 1 + self._item_offset
+            if item is not None and item != gcs.missions.current and item >= 0:
+                gcs.missions.current = item
+                if self._flying_items:
+                    self._save_mission(gcs.missions.items, item)
+                self._save_flight()
+                moved = True
         for ev in out.events:
             if ev.kind == "reached":
                 if ev.item is not None and self._flying_items and gcs is not None:
@@ -398,13 +410,6 @@ class Requests:
             if ev.kind == "completed" and ev.index >= 0 and not self._flying_items and gcs is not None \
                     and not gcs.shared and self.mode == MODE_AUTO:
                 gcs.missions.item_reached(ev.index + 1 + self._item_offset)  # config mission: phases = items
-        if gcs is not None and self.mode == MODE_AUTO:
-            item = self.ap.runner.current_item if self._flying_items else \
-                self.ap.runner.index + 1 + self._item_offset
-            if item is not None and item != gcs.missions.current and item >= 0:
-                gcs.missions.current = item
-                if self._flying_items:
-                    self._save_mission(gcs.missions.items, item)
-                self._save_flight()
-                self.send_mission_current()
+        if moved:
+            self.send_mission_current()
 
