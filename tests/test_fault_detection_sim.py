@@ -164,3 +164,21 @@ def test_a_thruster_pinned_healthy_overrides_the_esc_reports_too():
     ap.set_failed_axes(set())
     ap.pin_thruster(30.0, 1, PIN_FAILED)
     assert ap.failed_axes == {1}
+
+
+def test_the_quick_window_finds_nn2s_sway_failure_sooner_in_closed_loop(tmp_path):
+    """NN-2's shipped detector (config/faults.toml: the 3 s window of differenced rows) against the same
+    settings without it: a sway failure at 40 s is found within the 8 s window's length, and sooner
+    than by that window alone; nothing else is decided."""
+    shipped = load_detector_settings(model="nn2")[1]
+    assert shipped.quick_window_s > 0.0
+    found = {}
+    for name, settings in (("shipped", True), ("without", dataclasses.replace(shipped, quick_window_s=0.0))):
+        s, _ = simulate("nn2", "disturbed", "paper", phases=1, seed=SEED, faults=(parse_fault("Y:failed@40"),),
+                        fault_reports=False, detector=settings)
+        decisions = s["thruster_faults"]["decisions"]
+        assert [(d["axis"], d["state"]) for d in decisions] == [("Y", FAILED)], decisions
+        assert s["completed"]
+        found[name] = decisions[0]["t"] - 40.0
+    assert found["shipped"] <= shipped.fail_window_s
+    assert found["shipped"] <= found["without"] - 1.0, found

@@ -343,3 +343,90 @@ def test_a_half_thruster_whose_command_saturates_is_not_taken_for_failed(seed):
     d = np.random.default_rng(seed).uniform(-BOUND[1], BOUND[1], 120)
     decisions = _saturated(det, 0.5, 60.0, 120.0, d, seed=seed)
     assert FAILED not in [x.state for x in decisions if x.axis == 1], decisions
+
+
+NN2_DITHER = (2.0, 3.0, 2.0, 1.0)
+
+
+def _nn2_detector(quick_window_s: float) -> ThrusterFaultDetector:
+    """NN-2's step and its detector settings as config/faults.toml has them, the quick window as given."""
+    quick = {"quick_window_s": quick_window_s} if quick_window_s else {}
+    s = DetectorSettings(dither=NN2_DITHER, fit_every_s=0.75, confirm_s=1.5, **quick)
+    return ThrusterFaultDetector(s, LIMIT, BOUND, 0.25)
+
+
+def _first_failure(quick_window_s: float, seed: int, eta_y: float, seconds: float = 30.0):
+    det = _nn2_detector(quick_window_s)
+    assert _feed(det, np.ones(4), 60.0, seed=5 + seed, dithered=True, closed_loop=True) == []
+    eta = np.ones(4)
+    eta[1] = eta_y
+    return det, _feed(det, eta, seconds, t0=60.0, seed=6 + seed, u_scale=1.0, dithered=True, closed_loop=True)
+
+
+def test_the_quick_window_finds_a_failure_sooner_and_never_later():
+    """A failed sway thruster under NN-2's dither, six disturbances: with the 3 s window of differenced rows
+    the failure is found no later than by the 8 s window alone, and sooner in some; only sway is failed."""
+    sooner = 0
+    for seed in range(6):
+        times = []
+        for q in (0.0, 3.0):
+            det, decisions = _first_failure(q, seed, 0.0)
+            failed = [d for d in decisions if d.state == FAILED]
+            assert [d.axis for d in failed] == [1] and det.failed_axes == frozenset({1}), decisions
+            times.append(failed[0].t)
+        assert times[1] <= times[0], (seed, times)
+        sooner += times[1] <= times[0] - 1.0
+    assert sooner >= 2
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_quick_window_takes_a_half_thruster_for_degraded_not_failed(seed):
+    det, decisions = _first_failure(3.0, seed, 0.5, seconds=90.0)
+    states = [d.state for d in decisions if d.axis == 1]
+    assert FAILED not in states and DEGRADED in states, decisions
+    assert abs(det.eta[1] - 0.5) < 0.1
+
+
+def test_the_quick_window_gives_no_decision_on_healthy_axes():
+    det = _nn2_detector(3.0)
+    assert _feed(det, np.ones(4), 600.0, seed=3, closed_loop=True, dithered=True) == []
+    assert det.n_quick == 12
+
+
+def test_a_window_of_a_few_rows_is_not_a_windows_evidence():
+    """A healthy vehicle whose first seconds read weak on sway (seven rows: eta 0.30 +- 0.22 on the long
+    window) is not decided on them: a degraded decision waits for window_s of rows (before, NN-2's
+    settings took sway for degraded 1.75 s into this flight and for healthy again at 25.75 s)."""
+    det = _nn2_detector(0.0)
+    assert _feed(det, np.ones(4), 120.0, seed=8, dithered=True, closed_loop=True) == []
+    assert det.state == [HEALTHY] * 4
+
+
+def test_the_gap_test_takes_the_box_the_solver_keeps_for_the_dither():
+    """With the dither's room kept (core/nmpc.py set_headroom) a wound-up command sits at limit - dither
+    (sway: 22 of 25 N), under 90 % of the limit: the gap test counts it as saturated all the same."""
+    det = _nn2_detector(0.0)
+    assert _feed(det, np.ones(4), 60.0, seed=5, dithered=True) == []
+    rng = np.random.default_rng(3)
+    box = LIMIT - np.array(NN2_DITHER)
+    for k in range(16):
+        u = np.clip(0.3 * LIMIT * rng.standard_normal(4), -box, box)
+        u[1] = -box[1]
+        p = det.dither()
+        a = u + p
+        a[1] = 10.0  # nothing of the command, a disturbance opposing it
+        det.update(60.0 + 0.25 * k, u + p, a, p)
+    assert det._gap_run[1] >= 16  # noqa: SLF001 - every row passed the gap test
+
+
+def test_the_quick_window_setting_is_checked(tmp_path):
+    from companion.fault_config import load_detector_settings
+
+    with pytest.raises(ValueError, match="quick_window_s"):
+        DetectorSettings(quick_window_s=-1.0)
+    assert load_detector_settings(model="nn2")[1].quick_window_s > 0.0
+    assert load_detector_settings(model="nn1")[1].quick_window_s == 0.0
+    bad = tmp_path / "faults.toml"
+    bad.write_text("[detector]\nquick_window_s = -3\n")
+    with pytest.raises(ConfigError, match="detector"):
+        load_detector_settings(bad)

@@ -43,6 +43,15 @@ its decision fill the short one; an axis is not decided degraded while the short
 lower than the long one with confidence (a failure's first seconds read as a blend on the long
 window).
 
+With a dither, where the short window reads an axis below ``eta_degraded``, the failure test is also
+taken on the last ``quick_window_s`` (0: not) on the rows' differences: the dither alternates from tick
+to tick while the disturbance and the model's error change slower, so differencing keeps the
+instrument and drops most of the residual; a failure's first seconds fill that window while the short
+one still blends them with the healthy seconds before (NN-2: found after 3.5-4.25 s instead of 7.25-9.5).
+
+A decision waits for as many rows as its window holds (at the start, or after a gap in the ticks, a
+window of a few rows is not its length's evidence).
+
 Where the axis's command does not vary enough (its detrended spread under ``min_excitation`` of the
 thrust limit) the fit cannot tell a thruster from a current: the axis is ``untestable`` and no
 decision is taken on it (the caller reports that; a failed axis the controller no longer commands
@@ -124,6 +133,10 @@ class DetectorSettings:
     fail_window_s: float = 8.0
     long_every_s: float = 0.0
     fit_every_s: float = 0.5
+    #: A third, shortest window for the failure test [s] (0: none): fitted where the short window reads
+    #: the axis below eta_degraded; with a dither, a failure's first seconds fill it while the short
+    #: window still blends them with the healthy seconds before.
+    quick_window_s: float = 0.0
     #: A known pseudo-random +-dither added to each axis's command [N, N, N, N m] (0: none). With it the
     #: fit is an instrumental-variable one on the dither (module docstring); without, ordinary least squares.
     dither: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
@@ -143,6 +156,8 @@ class DetectorSettings:
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
         if not (math.isfinite(self.fit_every_s) and self.fit_every_s >= 0.0):
             raise ValueError(f"fit_every_s must be >= 0 (0: every tick), got {self.fit_every_s!r}")
+        if not (math.isfinite(self.quick_window_s) and self.quick_window_s >= 0.0):
+            raise ValueError(f"quick_window_s must be >= 0 (0: none), got {self.quick_window_s!r}")
         if not (math.isfinite(self.long_every_s) and self.long_every_s >= 0.0):
             raise ValueError(f"long_every_s must be >= 0 (0: window_s / 15), got {self.long_every_s!r}")
         if not (math.isfinite(self.confirm_s) and self.confirm_s >= 0.0):
@@ -240,9 +255,14 @@ class ThrusterFaultDetector:
         self.fits = [AxisFit() for _ in range(4)]
         self.n_short = max(settings.min_samples, int(round(settings.fail_window_s / self.T)))
         self.short_fits = [(math.nan,) * 4] * 4
+        self.n_quick = (max(settings.min_samples, int(round(settings.quick_window_s / self.T)))
+                        if settings.quick_window_s > 0.0 else 0)
+        self.quick_fits = [(math.nan, math.nan)] * 4
         self._untestable_run = [0] * 4
         self._gap_run = [0] * 4  # consecutive rows that pass the gap test (a saturated command, below)
-        self._gap_consts = list(zip((0.9 * self.limit).tolist(), self.bound.tolist()))  # (saturated from, bound)
+        # (saturated from, bound): 90 % of the box the solver has, which keeps room for the dither
+        # (core/nmpc.py set_headroom): a wound-up command sits at limit - dither, not at the limit.
+        self._gap_consts = list(zip((0.9 * (self.limit - self.dither_amplitude)).tolist(), self.bound.tolist()))
         self._decided_at = [-math.inf] * 4  # the time of each axis's last decision
         self._eta_acc = [[0.0, 0] for _ in range(4)]  # (sum, count) of a degraded axis's fits
         self._lapse = [0] * 4
@@ -385,9 +405,16 @@ class ThrusterFaultDetector:
         if iv and any(d and e < suspicious for (_, d), e in zip(self._axis_consts, short_fit[0])):
             short_ls = self._solve(G, k, dof, False)  # only where the dither fit is suspicious
         self.short_fits = list(zip(short_fit[0], short_fit[1], short_ls[0], short_ls[1]))
+        quick = self.quick_fits = [(math.nan, math.nan)] * 4
+        kq = min(self.n_quick, n)
+        if iv and kq and kq < k:
+            suspect = [i for i, ((_, d), e) in enumerate(zip(self._axis_consts, short_fit[0]))
+                       if d and e < st.eta_degraded]
+            if suspect:
+                quick = self.quick_fits = self._quick(suspect, kq)
         out: list[FaultDecision] = []
         zf, z, e_degraded = st.z_failed, st.z, st.eta_degraded
-        for axis, (es, ss, el, sl), fit in zip(range(4), self.short_fits, self.fits):
+        for axis, (es, ss, el, sl), (eq, sq), fit in zip(range(4), self.short_fits, quick, self.fits):
             if self.pins[axis] != PIN_AUTO:
                 continue
             fe = fit.eta
@@ -395,7 +422,8 @@ class ThrusterFaultDetector:
             # failure on the short window, neither failed nor degraded on the long one: NaN compares
             # false) and at least one of them finite. Anything else goes through _axis.
             if (self.state[axis] == HEALTHY and self.testable[axis] and not es + zf * ss < e_failed
-                    and not el + z * sl < e_failed and not fe + z * fit.se < e_degraded and (fe == fe or es == es)
+                    and not el + z * sl < e_failed and not eq + zf * sq < e_failed
+                    and not fe + z * fit.se < e_degraded and (fe == fe or es == es)
                     and not self._gap_run[axis]):
                 self._untestable_run[axis] = 0
                 self._lapse[axis] += 1
@@ -485,6 +513,38 @@ class ThrusterFaultDetector:
                     g[7] += spp
         return G, dof, H_all
 
+    def _quick(self, axes: list[int], k: int) -> list[tuple[float, float]]:
+        """The quick window's fit on ``axes`` over the last ``k`` rows: the instrumental-variable fit of
+        a on u with the dither as instrument, on the rows' differences (consecutive rows, their mean taken
+        out): the dither alternates tick to tick while the disturbance and the model's error mostly
+        change slower, so differencing keeps the instrument and drops most of what would otherwise be
+        residual. (eta, se) per axis, NaN where not fitted."""
+        rows = self._rows[-k:]
+        max_dt = 1.5 * self.T
+        out = [(math.nan, math.nan)] * 4
+        for i in axes:
+            du, da, dp = [], [], []
+            for r0, r1 in zip(rows, rows[1:]):
+                if r1[0] - r0[0] <= max_dt:  # not across a gap
+                    du.append(r1[1 + i] - r0[1 + i])
+                    da.append(r1[5 + i] - r0[5 + i])
+                    dp.append(r1[9 + i] - r0[9 + i])
+            m = len(dp)
+            if m < self.settings.min_samples:
+                continue
+            mu, ma, mp = sum(du) / m, sum(da) / m, sum(dp) / m
+            du = [v - mu for v in du]
+            da = [v - ma for v in da]
+            dp = [v - mp for v in dp]
+            szz = sum(v * v for v in dp)
+            szu = sum(x * y for x, y in zip(dp, du))
+            if szz <= 0.0 or abs(szu) <= 0.25 * szz:  # no instrument, or it does not move the command
+                continue
+            e = sum(x * y for x, y in zip(dp, da)) / szu
+            s2 = sum((y - e * x) ** 2 for x, y in zip(du, da)) / (m - 2)
+            out[i] = (e, math.sqrt(s2 * szz) / abs(szu))
+        return out
+
     def _solve(self, G: list[list[float]], n: int, dof: float, iv: bool):
         """(eta, se, excitation), each a list of 4 floats, from the detrended products ``G`` (see _gram);
         ``iv``: the dither is the instrument on the axes that have one, else the command itself (least
@@ -533,7 +593,9 @@ class ThrusterFaultDetector:
             self._votes[axis] = ("", 0)
             return out
         want, eta, why = "", math.nan, (math.nan, math.nan)  # why: the fit's (eta, se), written at a decision
-        since = t - self._decided_at[axis]  # a fit judges only what came after the axis's last decision
+        # A fit judges only what came after the axis's last decision, and only as much as the window
+        # holds (at the start, or after a gap, a window of a few rows is not window_s of evidence).
+        since = min(t - self._decided_at[axis], self._n * self.T + 1e-9)
         failed_iv = math.isfinite(eta_s) and eta_s + s.z_failed * se_s < s.eta_failed
         # Least squares alone convicts only beside a dither fit that is at least not healthy-looking.
         failed_ls = (math.isfinite(eta_ls) and eta_ls + s.z * se_ls < s.eta_failed
@@ -543,9 +605,13 @@ class ThrusterFaultDetector:
         # failure the long window, mostly from before it, reads a blend (NN-1: eta 0.4-0.55 7-19 s after).
         faulty = self.state[axis] == DEGRADED or (math.isfinite(fit.eta) and fit.eta + s.z * fit.se < s.eta_degraded)
         failed_iv = failed_iv or (faulty and math.isfinite(eta_s) and eta_s + s.z_corroborated * se_s < s.eta_failed)
+        eta_q, se_q = self.quick_fits[axis]
+        failed_q = math.isfinite(eta_q) and eta_q + s.z_failed * se_q < s.eta_failed and since >= s.quick_window_s
         if (failed_iv or failed_ls) and since >= s.fail_window_s:  # the short window: a failure
             e, se = (eta_s, se_s) if failed_iv else (eta_ls, se_ls)
             want, eta, why = FAILED, 0.0, (e, se)
+        elif failed_q:  # the quick window: a failure's first seconds
+            want, eta, why = FAILED, 0.0, (eta_q, se_q)
         elif gap and since >= s.fail_window_s and self.state[axis] != FAILED:
             # The gap test (a saturated command has no wiggle to fit): with the disturbance within the
             # observer's bound (the largest the design expects), eta is at most (a sgn(u) + bound) / |u|.
