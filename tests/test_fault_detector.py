@@ -430,3 +430,25 @@ def test_the_quick_window_setting_is_checked(tmp_path):
     bad.write_text("[detector]\nquick_window_s = -3\n")
     with pytest.raises(ConfigError, match="detector"):
         load_detector_settings(bad)
+
+
+@pytest.mark.parametrize("long_every_s", [0.0, 6.0, 8.0])
+def test_a_long_fit_of_a_few_rows_is_not_evidence_later(long_every_s):
+    """A healthy NN-1 flight's first 30 s, recorded (tests/data: the disturbed paper mission, seed 8),
+    whose first rows read sway as weak (the short window -0.27 +- 0.25 at 6 s). The long fit is made every
+    long_every fits; made at 6 s on six rows, it stood for the window until the next, and with it every
+    6 s that corroborated a failure at 10 s. Whatever its schedule: no decision."""
+    import json
+    from dataclasses import replace
+    from pathlib import Path
+
+    from companion.fault_config import load_detector_settings
+
+    doc = json.loads((Path(__file__).parent / "data" / "detector-nn1-seed8-start.json").read_text())
+    settings = replace(load_detector_settings(model="nn1")[1], long_every_s=long_every_s)
+    det = ThrusterFaultDetector(settings, np.array(doc["limit"]), np.array(doc["bound"]), doc["T"])
+    decisions = []
+    for row in doc["rows"]:
+        decisions += det.update(row[0], np.array(row[1:5]), np.array(row[5:9]))
+    assert decisions == [], decisions
+    assert det.short_fits[1][0] > 0.75  # the flight's sway reads healthy by then

@@ -50,7 +50,8 @@ instrument and drops most of the residual; a failure's first seconds fill that w
 one still blends them with the healthy seconds before (NN-2: found after 3.5-4.25 s instead of 7.25-9.5).
 
 A decision waits for as many rows as its window holds (at the start, or after a gap in the ticks, a
-window of a few rows is not its length's evidence).
+window of a few rows is not its length's evidence); the long fit, made every ``long_every_s``, is
+evidence for as many rows as it was made on.
 
 Where the axis's command does not vary enough (its detrended spread under ``min_excitation`` of the
 thrust limit) the fit cannot tell a thruster from a current: the axis is ``untestable`` and no
@@ -243,6 +244,7 @@ class ThrusterFaultDetector:
         long_s = settings.long_every_s or max(LONG_EVERY_S, settings.window_s / 15.0)
         self.long_every = max(1, int(round(long_s / (self.T * self.fit_every))))  # in fits
         self._long: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._long_n = 0  # the rows the long fit was made on
         self.dither_amplitude = np.asarray(settings.dither, dtype=float)
         self._iv = self.dither_amplitude > 0.0
         self._rng = np.random.default_rng(settings.seed)
@@ -392,6 +394,7 @@ class ThrusterFaultDetector:
         if self._long is None or self._fits % self.long_every == 0:
             G, dof, _ = self._gram(end - n, end)
             self._long = self._solve(G, n, dof, iv)
+            self._long_n = n
             for fit, e, se, x in zip(self.fits, *self._long):
                 fit.eta, fit.se, fit.excitation = e, se, x
         k = min(self.n_short, n)
@@ -603,7 +606,11 @@ class ThrusterFaultDetector:
         # Where the long window has already found a fault (the axis degraded, or its fit below the degraded
         # threshold with confidence), the short window need only say failed at z_corroborated: just after a
         # failure the long window, mostly from before it, reads a blend (NN-1: eta 0.4-0.55 7-19 s after).
-        faulty = self.state[axis] == DEGRADED or (math.isfinite(fit.eta) and fit.eta + s.z * fit.se < s.eta_degraded)
+        # The long fit as evidence: only as much as the rows it was made on (it is made every long_every
+        # fits: at the start, one of a few rows stood for the window until the next).
+        since_long = min(since, self._long_n * self.T + 1e-9)
+        faulty = self.state[axis] == DEGRADED or (since_long >= s.fail_window_s and math.isfinite(fit.eta)
+                                                  and fit.eta + s.z * fit.se < s.eta_degraded)
         failed_iv = failed_iv or (faulty and math.isfinite(eta_s) and eta_s + s.z_corroborated * se_s < s.eta_failed)
         eta_q, se_q = self.quick_fits[axis]
         failed_q = math.isfinite(eta_q) and eta_q + s.z_failed * se_q < s.eta_failed and since >= s.quick_window_s
@@ -618,7 +625,7 @@ class ThrusterFaultDetector:
             r = self._rows[-1]
             e_max = (r[5 + axis] * math.copysign(1.0, r[1 + axis]) + self.bound[axis]) / abs(r[1 + axis])
             want, eta, why = FAILED, 0.0, f"saturated, eta<={e_max:.2f}"
-        elif math.isfinite(fit.eta) and (since >= s.window_s or faulty and since >= s.fail_window_s):
+        elif math.isfinite(fit.eta) and (since_long >= s.window_s or faulty and since_long >= s.fail_window_s):
             hi, lo = fit.eta + s.z * fit.se, fit.eta - s.z * fit.se
             # A degraded axis may be found failed on the long window once the samples since its decision
             # fill the short one (the share of the command sent is the same quantity before and after).
