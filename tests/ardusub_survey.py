@@ -9,7 +9,9 @@ config/models/ardusub-sitl --controller config/controller-ardusub-sitl.toml --mo
   the companion on router 1, in real time; RC override as ArduSub's MAV_GCS_SYSID, as at the default
   configuration);
 - against ``sitl run --vehicle ardusub-sitl --lockstep --mission M`` with ``--lockstep`` on the companion
-  (our SITL with that profile, whose decoder is the same mixer and thruster model).
+  (our SITL with that profile, whose decoder is the same mixer and thruster model); also with the loop's
+  delay measured in the ArduSub flight (:func:`loop_delay_ms`) as ``--link-latency-ms`` (half of it each
+  way: in lockstep a demand then acts that long after the sample it answers).
 
 Each run's tlog is summarised by ``companion report --vehicle ardusub-sitl --mission M --json``; the
 figures compared are per phase the max 3D error, the ticks over the velocity box (the report's
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import subprocess
@@ -89,16 +92,107 @@ def report(folder: Path, mission: Path) -> dict:
             "completed": s["completed"], "ticks": s["ticks"], "status_counts": s["status_counts"], "report": s}
 
 
-def fly_ours(folder: Path, mission: Path, timeout: float = 600.0) -> dict:
-    """Our SITL with the ardusub-sitl profile, lockstep."""
+def loop_delay_ms(tlog: Path, T: float = 1.0) -> dict:
+    """How long after a state sample the command answering it leaves the companion, on the vehicle's
+    clock, from a ``companion run`` tlog: per tick (the first LOCAL_POSITION_NED at or after each step
+    ``T`` from the first one answered, as the companion's loop ticks; between ticks it resends the last
+    command at each sample) answered within 50 ms by an RC_CHANNELS_OVERRIDE, (the command's wall time
+    - the clocks' offset) - the sample's time_boot_ms. The
+    offset is the smallest wall - time_boot_ms over the samples (the fastest delivery), so each
+    delivery's extra over that floor counts and the floor itself (two localhost hops through MAVProxy)
+    does not. Returns the median, the 10th and 90th percentiles [ms] and the ticks counted."""
+    import statistics
+
+    from companion.link.mavlink import read_tlog
+
+    samples, sent = [], []
+    for t, m in read_tlog(tlog):
+        kind = m.get_type()
+        if kind == "LOCAL_POSITION_NED":
+            samples.append((t, m.time_boot_ms / 1e3))
+        elif kind == "RC_CHANNELS_OVERRIDE":
+            sent.append(t)
+    if not samples or not sent:
+        raise ValueError(f"{tlog}: no LOCAL_POSITION_NED or no RC_CHANNELS_OVERRIDE to time")
+    offset = min(w - v for w, v in samples)
+    delays, j, next_tick = [], 0, None
+    for wall, vehicle_t in samples:
+        while j < len(sent) and sent[j] < wall:
+            j += 1
+        if not (j < len(sent) and sent[j] - wall < 0.05):
+            continue
+        if next_tick is None:
+            next_tick = vehicle_t
+        if vehicle_t >= next_tick - 1e-6:
+            delays.append(1e3 * ((sent[j] - offset) - vehicle_t))
+            next_tick += T * (math.floor((vehicle_t - next_tick) / T + 1e-6) + 1)
+    if len(delays) < 10:
+        raise ValueError(f"{tlog}: {len(delays)} answered samples, too few to time the loop")
+    q = statistics.quantiles(delays, n=10)
+    return {"median_ms": statistics.median(delays), "p10_ms": q[0], "p90_ms": q[-1], "ticks": len(delays)}
+
+
+def thrust_lag_ms(tlog: Path, settle_s: float = 15.0) -> dict:
+    """When the vehicle's heave answers a command, relative to the command leaving the companion (on the
+    vehicle's clock as in :func:`loop_delay_ms`), from a ``companion run`` tlog with RC override: the
+    heave velocity at each LOCAL_POSITION_NED is predicted from the one before through the profile's
+    heave dynamics (eq. (3): m_z, W - B, Z_w, Z_w|w|, the RC throttle through its command table), the
+    throttle switching ``lag`` after each RC_CHANNELS_OVERRIDE left; the lag with the smallest rms
+    error, on a 5 ms grid from -50 to 150 ms, after the first ``settle_s`` of commands (the descent from
+    the surface, where ArduSub's SITL takes the buoyancy away)."""
+    import numpy as np
+
+    from companion.config import load_vehicle, resolve_vehicle
+    from companion.link import thrust
+    from companion.link.mavlink import read_tlog
+
+    v = load_vehicle(resolve_vehicle(VEHICLE))
+    samples, sent = [], []
+    n = np.zeros(4)
+    for t, m in read_tlog(tlog):
+        kind = m.get_type()
+        if kind == "LOCAL_POSITION_NED":
+            samples.append((t, m.time_boot_ms / 1e3, m.vz))
+        elif kind == "RC_CHANNELS_OVERRIDE":
+            n = thrust.from_rc_channels([getattr(m, f"chan{i}_raw") for i in range(1, 9)], n)
+            sent.append((t, float(thrust.denormalise(n, v.thrust_map)[2])))
+    s_arr, c_arr = np.array(samples), np.array(sent)
+    offset = float(np.min(s_arr[:, 0] - s_arr[:, 1]))
+    tc, force = c_arr[:, 0] - offset, c_arr[:, 1]
+    tv, w = s_arr[:, 1], s_arr[:, 2]
+    m_z, wb = v.mass_array[2], v.weight - v.buoyancy
+    z_w, z_ww = v.linear_damping_array[2], v.quadratic_damping_array[2]
+    pairs = [i for i in range(len(tv) - 1) if tc[0] + settle_s < tv[i] and tv[i + 1] < tc[-1]
+             and tv[i + 1] - tv[i] < 0.2]
+    curve = {}
+    for lag_ms in range(-50, 151, 5):
+        switch = tc + lag_ms / 1e3
+        err = []
+        for i in pairs:
+            ww, t, h = w[i], tv[i], 0.0025
+            while t < tv[i + 1] - 1e-9:
+                k = int(np.searchsorted(switch, t, side="right")) - 1
+                dt = min(h, tv[i + 1] - t)
+                ww += dt * ((force[k] if k >= 0 else 0.0) + wb + z_w * ww + z_ww * ww * abs(ww)) / m_z
+                t += dt
+            err.append(ww - w[i + 1])
+        curve[lag_ms] = float(np.sqrt(np.mean(np.square(err))))
+    best = min(curve, key=curve.get)
+    return {"lag_ms": best, "rms_mm_s": 1e3 * curve[best], "rms_at_minus_20_plus_20_mm_s":
+            [1e3 * curve.get(best - 20, math.nan), 1e3 * curve.get(best + 20, math.nan)], "intervals": len(pairs)}
+
+
+def fly_ours(folder: Path, mission: Path, timeout: float = 600.0, delay_ms: float = 0.0) -> dict:
+    """Our SITL with the ardusub-sitl profile, lockstep; ``delay_ms``: each command acts that long after
+    the sample it answers (``sitl run --link-latency-ms`` half of it, each way)."""
     from tests.ardusub_rig import free_udp_ports
 
     folder.mkdir(parents=True, exist_ok=True)
     (port,) = free_udp_ports(1)
     sitl_err = open(folder / "sitl.err", "w")  # noqa: SIM115 - closed below
     sitl = subprocess.Popen([str(BIN / "sitl"), "run", "--vehicle", VEHICLE, "--lockstep", "--mission", str(mission),
-                             "--port", str(port)], cwd=REPO, stdout=sitl_err, stderr=subprocess.STDOUT,
-                            start_new_session=True)
+                             "--port", str(port), "--link-latency-ms", str(delay_ms / 2.0)],
+                            cwd=REPO, stdout=sitl_err, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         time.sleep(1.0)
         with open(folder / "companion.err", "w") as err:
@@ -139,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     mission = cut_mission(args.mission, args.phases, args.out)
     result = {}
-    for name, fly in (("ours", fly_ours), ("ardusub", fly_ardusub)):
+    for name, fly in (("ardusub", fly_ardusub), ("ours", fly_ours)):
         if args.only in (None, name):
             t = time.monotonic()
             r = fly(args.out / name, mission)
@@ -147,6 +241,13 @@ def main(argv: list[str] | None = None) -> int:
             r.pop("report")
             result[name] = r
             print(name, json.dumps(r), flush=True)
+    if "ardusub" in result:  # ours again, with the loop's delay measured in ArduSub's flight
+        delay = result["ardusub"]["loop_delay"] = loop_delay_ms(args.out / "ardusub" / "companion.tlog")
+        result["ardusub"]["thrust_lag"] = thrust_lag_ms(args.out / "ardusub" / "companion.tlog")
+        r = fly_ours(args.out / "ours-delayed", mission, delay_ms=delay["median_ms"])
+        r.pop("report")
+        result["ours_delayed"] = r
+        print("ours with the loop delay", json.dumps(delay), json.dumps(r), flush=True)
     (args.out / "result.json").write_text(json.dumps(result, indent=1))
     return 0
 

@@ -2,7 +2,10 @@
 the companion flies a survey against ArduSub's own SITL without leaving the velocity box, and tracks within
 a few times of the same controller against our SITL running that profile (tests/ardusub_survey.py flies
 both: the same `companion run` command as a process, ArduSub behind MAVProxy in real time, ours in
-lockstep).
+lockstep). Ours is flown twice: as it is (the command acts at the sample it answers) and with the loop's
+delay measured in this run's ArduSub flight (its tlog: a state sample to the command leaving the
+companion, 13.6-16.4 ms median over three flights; the heave answers the command when it leaves), since
+the issue's 3x compares the controller against two simulations of the same vehicle and loop.
 
 The survey is survey-rov's first two phases (a 20 m leg and a half turn: the turn is where the per-axis
 encoder lost the vehicle), from ArduSub's start at the surface: about 3 min of wall, most of it ArduSub's
@@ -14,10 +17,12 @@ from __future__ import annotations
 import pytest
 
 from tests import ardusub_rig
-from tests.ardusub_survey import cut_mission, fly_ardusub, fly_ours
+from tests.ardusub_survey import cut_mission, fly_ardusub, fly_ours, loop_delay_ms
 
-#: The issue's target is 3x; measured 3.3-3.4x (docs/own-vehicle.md: heave, from ArduSub's EKF).
-#: The per-axis encoder this replaces was at 500x (10.7 m against 2 cm).
+#: The issue's target, against our SITL with ArduSub's loop delay: measured 1.9-2.1x (docs/own-vehicle.md).
+RATIO_TARGET = 3.0
+#: Against our SITL without the delay: measured 3.3-3.4x; the per-axis encoder this replaces was at 500x
+#: (10.7 m against 2 cm).
 RATIO_BOUND = 4.0
 
 
@@ -26,15 +31,21 @@ def test_survey_against_ardusub_within_a_few_times_of_our_sitl(tmp_path):
     if why is not None:
         pytest.skip(why)
     mission = cut_mission("survey-rov", 2, tmp_path)
-    ours = fly_ours(tmp_path / "ours", mission, timeout=120.0)
-    assert ours["completed"] and ours["velocity_ticks"] == 0, ours
     theirs = fly_ardusub(tmp_path / "ardusub", mission, timeout=240.0)
     assert theirs["completed"], theirs
-    assert theirs["phase_names"] == ours["phase_names"] == ["leg 1", "turn 1"]
     # no tick over the velocity box, the descent from the surface included
     assert theirs["velocity_ticks"] == 0, (theirs["velocity_ticks"], theirs["max_velocity_excess"])
-    worst_ours, worst_theirs = max(ours["max_3d_m"]), max(theirs["max_3d_m"])
-    assert worst_theirs <= RATIO_BOUND * worst_ours, (theirs["max_3d_m"], ours["max_3d_m"])
+    delay = loop_delay_ms(tmp_path / "ardusub" / "companion.tlog")
+    assert 0.0 < delay["median_ms"] < 100.0 and delay["ticks"] >= 60, delay
+    ours = fly_ours(tmp_path / "ours", mission, timeout=120.0)
+    delayed = fly_ours(tmp_path / "ours-delayed", mission, timeout=120.0, delay_ms=delay["median_ms"])
+    for run in (ours, delayed):
+        assert run["completed"] and run["velocity_ticks"] == 0, run
+        assert run["phase_names"] == theirs["phase_names"] == ["leg 1", "turn 1"]
+    worst_theirs = max(theirs["max_3d_m"])
+    assert max(delayed["max_3d_m"]) > max(ours["max_3d_m"])  # the delay is felt (heave)
+    assert worst_theirs <= RATIO_TARGET * max(delayed["max_3d_m"]), (theirs["max_3d_m"], delayed["max_3d_m"], delay)
+    assert worst_theirs <= RATIO_BOUND * max(ours["max_3d_m"]), (theirs["max_3d_m"], ours["max_3d_m"])
 
 
 def test_the_profiles_controller_file_is_controller_toml_but_nn1s_heave_margin():
