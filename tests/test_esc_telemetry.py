@@ -64,14 +64,15 @@ def test_sitl_sends_esc_telemetry_instead_of_esc_info():
             c.close()
 
 
-def test_a_failed_sway_thruster_is_found_from_esc_telemetry(tmp_path):
-    """The companion against `sitl run --esc-telemetry` in lockstep: the sway thruster fails at t >= 8 s;
-    the rpm says so within about 2 s, the underactuated mode takes over, the mission completes."""
+def _fly_a_sway_failure_with_esc_telemetry(tmp_path, *extra: str):
+    """The companion against `sitl run --esc-telemetry` in lockstep, the sway thruster failed at t >= 8 s
+    by SIM_THR_Y_FAIL; (the failure's time, the run's summary)."""
     mission = mission_file(tmp_path, duration=40.0)
     sitl, (_, port) = start_sitl(["--scenario", "disturbed", "--mission", str(mission), "--lockstep",
                                   "--esc-telemetry"])
     gcs = Client(("127.0.0.1", port))
-    comp = subprocess.Popen(companion_cmd(port, mission, tmp_path, "--lockstep"), stderr=subprocess.PIPE, text=True)
+    comp = subprocess.Popen(companion_cmd(port, mission, tmp_path, "--lockstep", *extra), stderr=subprocess.PIPE,
+                            text=True)
     try:
         odo = gcs.wait("ODOMETRY", 60.0, lambda m: m.time_usec >= 8_000_000)
         assert odo is not None, "the mission did not get going"
@@ -89,7 +90,13 @@ def test_a_failed_sway_thruster_is_found_from_esc_telemetry(tmp_path):
         gcs.close()
         stop_process(comp)
         stop_process(sitl)
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    return t_fail, json.loads((tmp_path / "summary.json").read_text())
+
+
+def test_a_failed_sway_thruster_is_found_from_esc_telemetry(tmp_path):
+    """The sway thruster fails at t >= 8 s; the rpm says so within about 2 s, the underactuated mode takes
+    over, the mission completes."""
+    t_fail, summary = _fly_a_sway_failure_with_esc_telemetry(tmp_path)
     assert summary["completed"], summary.get("exit_reason")
     esc = summary["esc_telemetry"]
     [dec] = esc["decisions"]
@@ -327,3 +334,20 @@ def test_a_partly_lost_axis_is_told_to_the_autopilot_as_its_efficiency():
     assert texts == [("ESC 0 failed (not turning): X 0.75 Y 0.75 N 0.75", mav.MAV_SEVERITY_WARNING)]
     assert len(notes) == 1 and "ESC 0 failed (not turning) at t=" in notes[0]
     assert stub.esc.failed_axes() == frozenset()
+
+
+def test_companion_run_takes_the_esc_thresholds_from_the_config_dir(tmp_path):
+    """`companion run --config-dir DIR` with a faults.toml whose [esc] confirm_s is 3 s (shipped 0.5 s):
+    the same failure is decided after those 3 s of a still motor, not within 2 s."""
+    from companion.config import CONFIG_DIR
+
+    shipped = (CONFIG_DIR / "faults.toml").read_text()
+    line = next(ln for ln in shipped.splitlines() if ln.startswith("confirm_s = 0.5"))  # the [esc] one
+    conf = tmp_path / "conf"
+    conf.mkdir()
+    (conf / "faults.toml").write_text(shipped.replace(line, "confirm_s = 3.0"))
+    t_fail, summary = _fly_a_sway_failure_with_esc_telemetry(tmp_path, "--config-dir", str(conf))
+    assert summary["completed"], summary.get("exit_reason")
+    [dec] = summary["esc_telemetry"]["decisions"]
+    assert (dec["esc"], dec["state"]) == (1, "failed")
+    assert 3.0 < dec["t"] - t_fail <= 5.0, (t_fail, dec)
