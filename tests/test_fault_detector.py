@@ -345,14 +345,14 @@ def test_a_half_thruster_whose_command_saturates_is_not_taken_for_failed(seed):
     assert FAILED not in [x.state for x in decisions if x.axis == 1], decisions
 
 
-NN2_DITHER = (2.0, 3.0, 2.0, 1.0)
-
-
 def _nn2_detector(quick_window_s: float) -> ThrusterFaultDetector:
-    """NN-2's step and its detector settings as config/faults.toml has them, the quick window as given."""
-    quick = {"quick_window_s": quick_window_s} if quick_window_s else {}
-    s = DetectorSettings(dither=NN2_DITHER, fit_every_s=0.75, confirm_s=1.5, **quick)
-    return ThrusterFaultDetector(s, LIMIT, BOUND, 0.25)
+    """NN-2's step and its detector settings from config/faults.toml, the quick window as given."""
+    from dataclasses import replace
+
+    from companion.fault_config import load_detector_settings
+
+    shipped = load_detector_settings(model="nn2")[1]
+    return ThrusterFaultDetector(replace(shipped, quick_window_s=quick_window_s), LIMIT, BOUND, 0.25)
 
 
 def _first_failure(quick_window_s: float, seed: int, eta_y: float, seconds: float = 30.0):
@@ -389,8 +389,8 @@ def test_the_quick_window_takes_a_half_thruster_for_degraded_not_failed(seed):
 
 def test_the_quick_window_gives_no_decision_on_healthy_axes():
     det = _nn2_detector(3.0)
+    assert det.n_quick > 0
     assert _feed(det, np.ones(4), 600.0, seed=3, closed_loop=True, dithered=True) == []
-    assert det.n_quick == 12
 
 
 def test_a_window_of_a_few_rows_is_not_a_windows_evidence():
@@ -408,7 +408,7 @@ def test_the_gap_test_takes_the_box_the_solver_keeps_for_the_dither():
     det = _nn2_detector(0.0)
     assert _feed(det, np.ones(4), 60.0, seed=5, dithered=True) == []
     rng = np.random.default_rng(3)
-    box = LIMIT - np.array(NN2_DITHER)
+    box = LIMIT - det.dither_amplitude
     for k in range(16):
         u = np.clip(0.3 * LIMIT * rng.standard_normal(4), -box, box)
         u[1] = -box[1]
@@ -424,12 +424,19 @@ def test_the_quick_window_setting_is_checked(tmp_path):
 
     with pytest.raises(ValueError, match="quick_window_s"):
         DetectorSettings(quick_window_s=-1.0)
+    with pytest.raises(ValueError, match="quick_window_s needs a dither"):
+        DetectorSettings(quick_window_s=3.0)
+    with pytest.raises(ValueError, match="shorter than fail_window_s"):
+        DetectorSettings(quick_window_s=8.0, fail_window_s=8.0, dither=(2.0, 3.0, 2.0, 1.0))
     assert load_detector_settings(model="nn2")[1].quick_window_s > 0.0
     assert load_detector_settings(model="nn1")[1].quick_window_s == 0.0
     bad = tmp_path / "faults.toml"
     bad.write_text("[detector]\nquick_window_s = -3\n")
     with pytest.raises(ConfigError, match="detector"):
         load_detector_settings(bad)
+    bad.write_text("[detector]\nquick_window_s = 3\n")  # NN-1 has no dither: nothing to fit it on
+    with pytest.raises(ConfigError, match="needs a dither"):
+        load_detector_settings(bad, model="nn1")
 
 
 @pytest.mark.parametrize("long_every_s", [0.0, 6.0, 8.0])

@@ -75,6 +75,7 @@ AXIS_NAMES = ("X", "Y", "Z", "N")
 HEALTHY, DEGRADED, FAILED = "healthy", "degraded", "failed"
 _NPROD = 3 + 12 * 4  # a row's products: 1, t, t^2, then per axis (u, a, p, tu, ta, tp, uu, aa, ua, pp, pu, pa)
 _ZERO4 = [0.0, 0.0, 0.0, 0.0]
+_NO_QUICK = ((math.nan, math.nan),) * 4  # no quick fit on any axis (shared, never written)
 
 
 def _products(t: float, u, a, p) -> list[float]:
@@ -170,6 +171,12 @@ class DetectorSettings:
         if self.dither_sequence not in DITHER_SEQUENCES:
             raise ValueError(f"dither_sequence must be one of {', '.join(DITHER_SEQUENCES)}, got "
                              f"{self.dither_sequence!r}")
+        if self.quick_window_s > 0.0 and not self.quick_window_s < self.fail_window_s:
+            raise ValueError(f"quick_window_s must be shorter than fail_window_s ({self.fail_window_s:g} s), got "
+                             f"{self.quick_window_s!r}")
+        if self.quick_window_s > 0.0 and not any(v > 0.0 for v in self.dither):
+            raise ValueError("quick_window_s needs a dither (its fit is on the dither), got dither "
+                             f"{list(self.dither)!r}")
 
 
 @dataclass(frozen=True)
@@ -259,7 +266,7 @@ class ThrusterFaultDetector:
         self.short_fits = [(math.nan,) * 4] * 4
         self.n_quick = (max(settings.min_samples, int(round(settings.quick_window_s / self.T)))
                         if settings.quick_window_s > 0.0 else 0)
-        self.quick_fits = [(math.nan, math.nan)] * 4
+        self.quick_fits = _NO_QUICK
         self._untestable_run = [0] * 4
         self._gap_run = [0] * 4  # consecutive rows that pass the gap test (a saturated command, below)
         # (saturated from, bound): 90 % of the box the solver has, which keeps room for the dither
@@ -408,7 +415,7 @@ class ThrusterFaultDetector:
         if iv and any(d and e < suspicious for (_, d), e in zip(self._axis_consts, short_fit[0])):
             short_ls = self._solve(G, k, dof, False)  # only where the dither fit is suspicious
         self.short_fits = list(zip(short_fit[0], short_fit[1], short_ls[0], short_ls[1]))
-        quick = self.quick_fits = [(math.nan, math.nan)] * 4
+        quick = self.quick_fits = _NO_QUICK
         kq = min(self.n_quick, n)
         if iv and kq and kq < k:
             suspect = [i for i, ((_, d), e) in enumerate(zip(self._axis_consts, short_fit[0]))
