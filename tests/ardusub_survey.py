@@ -92,31 +92,39 @@ def report(folder: Path, mission: Path) -> dict:
             "completed": s["completed"], "ticks": s["ticks"], "status_counts": s["status_counts"], "report": s}
 
 
-def loop_delay_ms(tlog: Path, T: float = 1.0) -> dict:
-    """How long after a state sample the command answering it leaves the companion, on the vehicle's
-    clock, from a ``companion run`` tlog: per tick (the first LOCAL_POSITION_NED at or after each step
-    ``T`` from the first one answered, as the companion's loop ticks; between ticks it resends the last
-    command at each sample) answered within 50 ms by an RC_CHANNELS_OVERRIDE, (the command's wall time
-    - the clocks' offset) - the sample's time_boot_ms. The
-    offset is the smallest wall - time_boot_ms over the samples (the fastest delivery), so each
-    delivery's extra over that floor counts and the floor itself (two localhost hops through MAVProxy)
-    does not. Returns the median, the 10th and 90th percentiles [ms] and the ticks counted."""
-    import statistics
-
+def _timeline(tlog: Path) -> tuple[list[tuple[float, float, float]], list[tuple[float, list[int]]], float]:
+    """A ``companion run`` tlog's state samples (wall time, vehicle time, vz) from LOCAL_POSITION_NED and
+    the commands sent (wall time, RC channels 1-8) from RC_CHANNELS_OVERRIDE, and the clocks' offset:
+    the smallest wall - time_boot_ms over the samples (the fastest delivery), so that a delivery's extra
+    over that floor counts on the vehicle's clock and the floor itself (two localhost hops through
+    MAVProxy) does not."""
     from companion.link.mavlink import read_tlog
 
     samples, sent = [], []
     for t, m in read_tlog(tlog):
         kind = m.get_type()
         if kind == "LOCAL_POSITION_NED":
-            samples.append((t, m.time_boot_ms / 1e3))
+            samples.append((t, m.time_boot_ms / 1e3, m.vz))
         elif kind == "RC_CHANNELS_OVERRIDE":
-            sent.append(t)
+            sent.append((t, [getattr(m, f"chan{i}_raw") for i in range(1, 9)]))
     if not samples or not sent:
         raise ValueError(f"{tlog}: no LOCAL_POSITION_NED or no RC_CHANNELS_OVERRIDE to time")
-    offset = min(w - v for w, v in samples)
+    return samples, sent, min(w - v for w, v, _ in samples)
+
+
+def loop_delay_ms(tlog: Path, T: float = 1.0) -> dict:
+    """How long after a state sample the command answering it leaves the companion, on the vehicle's
+    clock (:func:`_timeline`): per tick (the first LOCAL_POSITION_NED at or after each step ``T`` from
+    the first one answered, as the companion's loop ticks; between ticks it resends the last command at
+    each sample) answered within 50 ms by an RC_CHANNELS_OVERRIDE, (the command's wall time - the
+    clocks' offset) - the sample's time_boot_ms. Returns the median, the 10th and 90th percentiles [ms]
+    and the ticks counted."""
+    import statistics
+
+    samples, commands, offset = _timeline(tlog)
+    sent = [t for t, _ in commands]
     delays, j, next_tick = [], 0, None
-    for wall, vehicle_t in samples:
+    for wall, vehicle_t, _ in samples:
         while j < len(sent) and sent[j] < wall:
             j += 1
         if not (j < len(sent) and sent[j] - wall < 0.05):
@@ -134,32 +142,25 @@ def loop_delay_ms(tlog: Path, T: float = 1.0) -> dict:
 
 def thrust_lag_ms(tlog: Path, settle_s: float = 15.0) -> dict:
     """When the vehicle's heave answers a command, relative to the command leaving the companion (on the
-    vehicle's clock as in :func:`loop_delay_ms`), from a ``companion run`` tlog with RC override: the
-    heave velocity at each LOCAL_POSITION_NED is predicted from the one before through the profile's
-    heave dynamics (eq. (3): m_z, W - B, Z_w, Z_w|w|, the RC throttle through its command table), the
-    throttle switching ``lag`` after each RC_CHANNELS_OVERRIDE left; the lag with the smallest rms
-    error, on a 5 ms grid from -50 to 150 ms, after the first ``settle_s`` of commands (the descent from
-    the surface, where ArduSub's SITL takes the buoyancy away)."""
+    vehicle's clock, :func:`_timeline`), from a ``companion run`` tlog with RC override: the heave
+    velocity at each LOCAL_POSITION_NED is predicted from the one before through the profile's heave
+    dynamics (eq. (3): m_z, W - B, Z_w, Z_w|w|, the RC throttle through its command table), the throttle
+    switching ``lag`` after each RC_CHANNELS_OVERRIDE left; the lag with the smallest rms error, on a
+    5 ms grid from -50 to 150 ms, after the first ``settle_s`` of commands (the descent from the surface,
+    where ArduSub's SITL takes the buoyancy away)."""
     import numpy as np
 
     from companion.config import load_vehicle, resolve_vehicle
     from companion.link import thrust
-    from companion.link.mavlink import read_tlog
 
     v = load_vehicle(resolve_vehicle(VEHICLE))
-    samples, sent = [], []
-    n = np.zeros(4)
-    for t, m in read_tlog(tlog):
-        kind = m.get_type()
-        if kind == "LOCAL_POSITION_NED":
-            samples.append((t, m.time_boot_ms / 1e3, m.vz))
-        elif kind == "RC_CHANNELS_OVERRIDE":
-            n = thrust.from_rc_channels([getattr(m, f"chan{i}_raw") for i in range(1, 9)], n)
-            sent.append((t, float(thrust.denormalise(n, v.thrust_map)[2])))
-    s_arr, c_arr = np.array(samples), np.array(sent)
-    offset = float(np.min(s_arr[:, 0] - s_arr[:, 1]))
-    tc, force = c_arr[:, 0] - offset, c_arr[:, 1]
-    tv, w = s_arr[:, 1], s_arr[:, 2]
+    samples, commands, offset = _timeline(tlog)
+    forces, n = [], np.zeros(4)
+    for _, chans in commands:
+        n = thrust.from_rc_channels(chans, n)
+        forces.append(float(thrust.denormalise(n, v.thrust_map)[2]))
+    tc = np.array([t for t, _ in commands]) - offset
+    tv, w = np.array([s[1] for s in samples]), np.array([s[2] for s in samples])
     m_z, wb = v.mass_array[2], v.weight - v.buoyancy
     z_w, z_ww = v.linear_damping_array[2], v.quadratic_damping_array[2]
     pairs = [i for i in range(len(tv) - 1) if tc[0] + settle_s < tv[i] and tv[i + 1] < tc[-1]
@@ -173,7 +174,7 @@ def thrust_lag_ms(tlog: Path, settle_s: float = 15.0) -> dict:
             while t < tv[i + 1] - 1e-9:
                 k = int(np.searchsorted(switch, t, side="right")) - 1
                 dt = min(h, tv[i + 1] - t)
-                ww += dt * ((force[k] if k >= 0 else 0.0) + wb + z_w * ww + z_ww * ww * abs(ww)) / m_z
+                ww += dt * ((forces[k] if k >= 0 else 0.0) + wb + z_w * ww + z_ww * ww * abs(ww)) / m_z
                 t += dt
             err.append(ww - w[i + 1])
         curve[lag_ms] = float(np.sqrt(np.mean(np.square(err))))

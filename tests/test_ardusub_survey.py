@@ -4,7 +4,7 @@ a few times of the same controller against our SITL running that profile (tests/
 both: the same `companion run` command as a process, ArduSub behind MAVProxy in real time, ours in
 lockstep). Ours is flown twice: as it is (the command acts at the sample it answers) and with the loop's
 delay measured in this run's ArduSub flight (its tlog: a state sample to the command leaving the
-companion, 13.6-16.4 ms median over three flights; the heave answers the command when it leaves), since
+companion, 9.6-16.4 ms median over five flights; the heave answers the command when it leaves), since
 the issue's 3x compares the controller against two simulations of the same vehicle and loop.
 
 The survey is survey-rov's first two phases (a 20 m leg and a half turn: the turn is where the per-axis
@@ -19,9 +19,9 @@ import pytest
 from tests import ardusub_rig
 from tests.ardusub_survey import cut_mission, fly_ardusub, fly_ours, loop_delay_ms
 
-#: The issue's target, against our SITL with ArduSub's loop delay: measured 1.9-2.1x (docs/own-vehicle.md).
+#: The issue's target, against our SITL with ArduSub's loop delay: measured 1.8-2.1x (docs/own-vehicle.md).
 RATIO_TARGET = 3.0
-#: Against our SITL without the delay: measured 3.3-3.4x; the per-axis encoder this replaces was at 500x
+#: Against our SITL without the delay: measured 2.8-3.4x; the per-axis encoder this replaces was at 500x
 #: (10.7 m against 2 cm).
 RATIO_BOUND = 4.0
 
