@@ -46,7 +46,7 @@ def test_a_failed_sway_thruster_is_found_and_the_underactuated_mode_flies_on(tmp
                       fault_reports=False, detector=True, tlog=tlog)
     failed = [d for d in _decisions(s, "Y") if d["state"] == FAILED]
     assert failed, s["thruster_faults"]
-    assert 40.0 < failed[0]["t"] <= 40.0 + 30.0  # 25 s here (the descent; Phase 3 at 300 s: 8-13 s)
+    assert 40.0 < failed[0]["t"] <= 40.0 + 15.0  # 5 s here (in the descent; Phase 3 at 300 s: 4-10 s)
     assert s["completed"]
     assert s["thruster_faults"]["state"]["Y"] == FAILED and s["thruster_faults"]["fail_safe"] is None
     assert [d for d in s["thruster_faults"]["decisions"] if d["axis"] != "Y"] == []
@@ -182,3 +182,21 @@ def test_the_quick_window_finds_nn2s_sway_failure_sooner_in_closed_loop(tmp_path
         found[name] = decisions[0]["t"] - 40.0
     assert found["shipped"] <= shipped.fail_window_s
     assert found["shipped"] <= found["without"] - 1.0, found
+
+
+def test_the_change_test_finds_nn1s_sway_failure_sooner_in_closed_loop():
+    """NN-1's shipped detector (config/faults.toml: the change test over 20 s, the fits every third tick
+    while all reads healthy) against the same settings without the change test: a sway failure at 40 s
+    (its command runs to the limit) is found sooner; nothing else is decided before it."""
+    shipped = load_detector_settings(model="nn1")[1]
+    assert shipped.change_window_s > 0.0
+    found = {}
+    for name, settings in (("shipped", True), ("without", dataclasses.replace(shipped, change_window_s=0.0))):
+        s, _ = simulate("nn1", "disturbed", "paper", phases=1, seed=SEED, faults=(parse_fault("Y:failed@40"),),
+                        fault_reports=False, detector=settings)
+        decisions = s["thruster_faults"]["decisions"]
+        assert [(d["axis"], d["state"]) for d in decisions][:1] == [("Y", FAILED)], decisions
+        assert s["completed"]
+        found[name] = decisions[0]["t"] - 40.0
+    assert found["shipped"] <= found["without"] - 1.0, found
+    assert found["shipped"] <= shipped.fail_window_s, found

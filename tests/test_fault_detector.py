@@ -459,3 +459,131 @@ def test_a_long_fit_of_a_few_rows_is_not_evidence_later(long_every_s):
         decisions += det.update(row[0], np.array(row[1:5]), np.array(row[5:9]))
     assert decisions == [], decisions
     assert det.short_fits[1][0] > 0.75  # the flight's sway reads healthy by then
+
+
+def _nn1_detector(**kw) -> ThrusterFaultDetector:
+    """NN-1's step (1 s) and its detector settings from config/faults.toml, with ``kw`` on top."""
+    from dataclasses import replace
+
+    from companion.fault_config import load_detector_settings
+
+    return ThrusterFaultDetector(replace(load_detector_settings(model="nn1")[1], **kw), LIMIT, BOUND, 1.0)
+
+
+def _wound_up(det: ThrusterFaultDetector, fail_at: float, seconds: float, d_y: float, seed: int):
+    """A healthy wandering command on every axis, then from ``fail_at`` sway delivers nothing and its
+    command winds up to -25 N over 5 s (the controller against the thrust it lost) and stays; the
+    disturbance on sway ``d_y`` + 1 N noise throughout (continuous across the failure)."""
+    rng = np.random.default_rng(seed)
+    out, walk = [], np.zeros(4)
+    for k in range(int(round(seconds / det.T))):
+        t = k * det.T
+        walk = 0.8 * walk + 0.06 * LIMIT * rng.standard_normal(4)
+        u = np.clip(walk, -LIMIT, LIMIT)
+        d = rng.normal(0.0, 1.0, 4)
+        d[1] += d_y
+        eta = np.ones(4)
+        if t >= fail_at:
+            u[1] = max(-LIMIT[1], -5.0 * (t - fail_at + 1.0))
+            eta[1] = 0.0
+        out += det.update(t, u, eta * u + d)
+    return out
+
+
+def test_the_change_test_finds_a_wound_up_failure_sooner_and_never_later():
+    """Sway fails at 60 s and its command runs to the limit over 5 s (as in NN-1's flights) against a small
+    disturbance (3 N, opposing the command), eight draws: once saturated the short window has no wiggle to
+    fit, and the gap test cannot rule a healthy axis out (eta <= (-3 + 14) / 25 = 0.44, above 0.3); the
+    rows before the failure pin the disturbance, so the change test finds it no later than the short
+    window alone, and sooner by 2 s or more in most (by 27 s in one)."""
+    sooner = 0
+    for seed in range(8):
+        times = []
+        for window in (0.0, 20.0):
+            det = _nn1_detector(change_window_s=window)
+            decisions = _wound_up(det, 60.0, 120.0, 3.0, seed)
+            assert {d.axis for d in decisions} == {1}, decisions
+            if window:  # without the change test a degraded decision comes first in one (30 s to failed)
+                assert decisions[0].state == FAILED, decisions
+            times.append(next(d.t for d in decisions if d.state == FAILED) - 60.0)
+        assert 0.0 < times[1] <= times[0], (seed, times)
+        assert times[1] <= 6.0, (seed, times)
+        sooner += times[1] <= times[0] - 2.0
+    assert sooner >= 5
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_change_test_takes_a_healthy_command_at_its_limit_for_healthy(seed):
+    """The same command run to the limit, the thruster healthy (the step needs all of it): no decision."""
+    det = _nn1_detector(change_window_s=20.0)
+    rng = np.random.default_rng(seed)
+    walk, decisions = np.zeros(4), []
+    for k in range(120):
+        t = float(k)
+        walk = 0.8 * walk + 0.06 * LIMIT * rng.standard_normal(4)
+        u = np.clip(walk, -LIMIT, LIMIT)
+        if t >= 60.0:
+            u[1] = max(-LIMIT[1], -5.0 * (t - 59.0))
+        d = rng.normal(0.0, 1.0, 4) + np.array([0.0, 3.0, 0.0, 0.0])
+        decisions += det.update(t, u, u + d)
+    assert decisions == []
+
+
+def test_the_change_test_gives_no_decision_on_healthy_axes():
+    det = _nn1_detector()
+    assert det.n_change > 0  # config/faults.toml's NN-1 has it
+    assert _feed(det, np.ones(4), 900.0, seed=3, closed_loop=True) == []
+    assert _feed(det, np.ones(4), 900.0, t0=900.0, seed=4) == []
+
+
+def test_fitting_less_often_while_healthy_decides_as_fitting_every_tick_within_the_idle_ticks():
+    """NN-1 fitting every third tick while every axis reads healthy (config/faults.toml) against every
+    tick, on the flight of the change test's: under half the fits while healthy, and the same decisions
+    on the failure, each at most two ticks later (the first fit in doubt comes at most two ticks late;
+    from it on, every tick)."""
+    got, fits = {}, {}
+    for idle in (0.0, 3.0):
+        det = _nn1_detector(idle_fit_every_s=idle)
+        assert det.idle_every == (1 if idle == 0.0 else 3)
+        made, seen = 0, det.short_fits
+        update = det.update
+
+        def counting(t, u, a, p=None, _update=update, _det=det):
+            nonlocal made, seen
+            out = _update(t, u, a, p)
+            if _det.short_fits is not seen:  # a fit was made (short_fits is a new list at each)
+                seen = _det.short_fits
+                made += t < 60.0
+            return out
+
+        det.update = counting
+        got[idle] = _wound_up(det, 60.0, 120.0, 3.0, seed=1)
+        fits[idle] = made
+    assert fits[3.0] < 0.5 * fits[0.0], fits
+    every, idle = got[0.0], got[3.0]
+    assert [(d.axis, d.state) for d in every][:1] == [(1, FAILED)], every
+    assert [(d.axis, d.state) for d in idle] == [(d.axis, d.state) for d in every]
+    for a, b in zip(every, idle):
+        assert 0.0 <= b.t - a.t <= 2.0 + 1e-9, (a, b)
+
+
+def test_the_change_and_idle_settings_are_checked(tmp_path):
+    from companion.fault_config import load_detector_settings
+
+    with pytest.raises(ValueError, match="change_window_s"):
+        DetectorSettings(change_window_s=-1.0)
+    with pytest.raises(ValueError, match="longer than fail_window_s"):
+        DetectorSettings(change_window_s=8.0, fail_window_s=8.0)
+    with pytest.raises(ValueError, match="at most window_s and trend_s"):
+        DetectorSettings(change_window_s=30.0, window_s=60.0)
+    with pytest.raises(ValueError, match="idle_fit_every_s must be 0 or at least fit_every_s"):
+        DetectorSettings(idle_fit_every_s=0.25, fit_every_s=0.5)
+    assert load_detector_settings(model="nn1")[1].change_window_s > 0.0
+    assert load_detector_settings(model="nn2")[1].change_window_s == 0.0
+    bad = tmp_path / "faults.toml"
+    bad.write_text("[detector]\nchange_window_s = 30\n")  # longer than [detector]'s 20 s window
+    with pytest.raises(ConfigError, match="at most window_s and trend_s"):
+        load_detector_settings(bad)
+    bad.write_text("[detector]\nidle_fit_every_s = -1\n")
+    with pytest.raises(ConfigError, match="idle_fit_every_s"):
+        load_detector_settings(bad)

@@ -49,6 +49,20 @@ to tick while the disturbance and the model's error change slower, so differenci
 instrument and drops most of the residual; a failure's first seconds fill that window while the short
 one still blends them with the healthy seconds before (NN-2: found after 3.5-4.25 s instead of 7.25-9.5).
 
+Where the short window reads an axis below ``eta_degraded`` (or cannot read it, its command at the
+limit), the change test (``change_window_s``, 0: not) fits the last ``change_window_s`` as
+a = eta_pre u_pre + eta_post u_post + c0 + c1 t, the command split at each of the short window's rows
+(u_pre the command before the split and 0 after, u_post the rest): the disturbance is one line through
+both, so the rows before the split pin it and those after tell eta_post even from a command held at
+its limit, where the short window has no wiggle to fit and the gap test's bound is loose. The split
+whose eta_post + z_failed se reads lowest is the test's (NN-1: sway failures found after 4-10 s
+instead of 8-13 s). It needs the command after the split to move apart from what the line and the
+command before explain; a constant command in a still sea tells nothing.
+
+The short fit is made every ``fit_every_s``, or every ``idle_fit_every_s`` while every axis reads
+healthy on every window (no short fit below ``eta_degraded``, no vote, no row at the limit): the first
+fit in doubt takes it back to ``fit_every_s``, which decisions are counted in.
+
 A decision waits for as many rows as its window holds (at the start, or after a gap in the ticks, a
 window of a few rows is not its length's evidence); the long fit, made every ``long_every_s``, is
 evidence for as many rows as it was made on.
@@ -67,6 +81,7 @@ from __future__ import annotations
 
 import bisect
 import math
+import operator
 from dataclasses import dataclass
 
 import numpy as np
@@ -76,6 +91,7 @@ HEALTHY, DEGRADED, FAILED = "healthy", "degraded", "failed"
 _NPROD = 3 + 12 * 4  # a row's products: 1, t, t^2, then per axis (u, a, p, tu, ta, tp, uu, aa, ua, pp, pu, pa)
 _ZERO4 = [0.0, 0.0, 0.0, 0.0]
 _NO_QUICK = ((math.nan, math.nan),) * 4  # no quick fit on any axis (shared, never written)
+_TIME = operator.itemgetter(0)  # a row's time
 
 
 def _products(t: float, u, a, p) -> list[float]:
@@ -96,6 +112,8 @@ LONG_EVERY_S = 2.0
 #: The window's times are taken from t0; once its oldest row is this far from t0 [s], t0 moves to it and
 #: the running sums are made afresh (their t^2 terms, and their rounding, grow with t - t0).
 REBASE_S = 120.0
+#: The change test's fewest rows after its split (one row's eta is its noise over the command).
+CHANGE_MIN_ROWS = 2
 #: Pins (a parameter): follow the detector, hold the axis failed, or ignore the detector (healthy).
 PIN_AUTO, PIN_FAILED, PIN_HEALTHY = 0, 1, 2
 #: The dither's sequences (DetectorSettings.dither_sequence).
@@ -135,10 +153,19 @@ class DetectorSettings:
     fail_window_s: float = 8.0
     long_every_s: float = 0.0
     fit_every_s: float = 0.5
+    #: The short fit's rate while every axis reads healthy on every window [s] (0: fit_every_s): the
+    #: first fit that reads an axis below eta_degraded (or anything else in doubt) takes it back to
+    #: fit_every_s, which the decisions are counted in.
+    idle_fit_every_s: float = 0.0
     #: A third, shortest window for the failure test [s] (0: none): fitted where the short window reads
     #: the axis below eta_degraded; with a dither, a failure's first seconds fill it while the short
     #: window still blends them with the healthy seconds before.
     quick_window_s: float = 0.0
+    #: The change test's window [s] (0: none): where the short window reads an axis below eta_degraded,
+    #: a = eta_pre u + eta_post u' + c0 + c1 t over this window, the command split at each of the last
+    #: fail_window_s's rows (before, after), the disturbance one line through both: the rows before the
+    #: split pin the disturbance, so the rows after tell eta_post even from a saturated command.
+    change_window_s: float = 0.0
     #: A known pseudo-random +-dither added to each axis's command [N, N, N, N m] (0: none). With it the
     #: fit is an instrumental-variable one on the dither (module docstring); without, ordinary least squares.
     dither: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
@@ -158,6 +185,8 @@ class DetectorSettings:
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
         if not (math.isfinite(self.fit_every_s) and self.fit_every_s >= 0.0):
             raise ValueError(f"fit_every_s must be >= 0 (0: every tick), got {self.fit_every_s!r}")
+        if not (math.isfinite(self.idle_fit_every_s) and self.idle_fit_every_s >= 0.0):
+            raise ValueError(f"idle_fit_every_s must be >= 0 (0: fit_every_s), got {self.idle_fit_every_s!r}")
         if not (math.isfinite(self.quick_window_s) and self.quick_window_s >= 0.0):
             raise ValueError(f"quick_window_s must be >= 0 (0: none), got {self.quick_window_s!r}")
         if not (math.isfinite(self.long_every_s) and self.long_every_s >= 0.0):
@@ -171,9 +200,19 @@ class DetectorSettings:
         if self.dither_sequence not in DITHER_SEQUENCES:
             raise ValueError(f"dither_sequence must be one of {', '.join(DITHER_SEQUENCES)}, got "
                              f"{self.dither_sequence!r}")
+        if not (math.isfinite(self.change_window_s) and self.change_window_s >= 0.0):
+            raise ValueError(f"change_window_s must be >= 0 (0: none), got {self.change_window_s!r}")
         if self.quick_window_s > 0.0 and not self.quick_window_s < self.fail_window_s:
             raise ValueError(f"quick_window_s must be shorter than fail_window_s ({self.fail_window_s:g} s), got "
                              f"{self.quick_window_s!r}")
+        if self.change_window_s > 0.0 and not (self.fail_window_s < self.change_window_s
+                                               <= min(self.window_s, self.trend_s)):
+            raise ValueError(f"change_window_s must be longer than fail_window_s ({self.fail_window_s:g} s: the rows "
+                             f"before its splits) and at most window_s and trend_s ({self.window_s:g}, "
+                             f"{self.trend_s:g} s: one line in time through it), got {self.change_window_s!r}")
+        if 0.0 < self.idle_fit_every_s < self.fit_every_s:
+            raise ValueError(f"idle_fit_every_s must be 0 or at least fit_every_s ({self.fit_every_s:g} s), got "
+                             f"{self.idle_fit_every_s!r}")
         if self.quick_window_s > 0.0 and not any(v > 0.0 for v in self.dither):
             raise ValueError("quick_window_s needs a dither (its fit is on the dither), got dither "
                              f"{list(self.dither)!r}")
@@ -234,6 +273,10 @@ class ThrusterFaultDetector:
         # counted in fits.
         self.fit_every = max(1, int(round(settings.fit_every_s / self.T)))
         self.n_confirm = max(1, int(math.ceil(settings.confirm_s / (self.T * self.fit_every) - 1e-9)))
+        # While every axis reads healthy, every idle_every ticks (a multiple of fit_every).
+        self.idle_every = self.fit_every * max(1, int(round(settings.idle_fit_every_s / (self.T * self.fit_every))))
+        self._idle = False
+        self._last_fit_tick = 0
         # The window: rows (t - t0, u[4], a[4], p[4]) in a list at most twice its length (shifted down
         # once full, t0 moved to its first kept row's time then); a fit's sums are the inner products of
         # the columns (1, t, u, a, p) that it needs (see _gram), kept as running sums: _P[i] is the sum
@@ -267,6 +310,9 @@ class ThrusterFaultDetector:
         self.n_quick = (max(settings.min_samples, int(round(settings.quick_window_s / self.T)))
                         if settings.quick_window_s > 0.0 else 0)
         self.quick_fits = _NO_QUICK
+        self.n_change = (max(settings.min_samples, int(round(settings.change_window_s / self.T)))
+                         if settings.change_window_s > 0.0 else 0)
+        self.change_fits = _NO_QUICK
         self._untestable_run = [0] * 4
         self._gap_run = [0] * 4  # consecutive rows that pass the gap test (a saturated command, below)
         # (saturated from, bound): 90 % of the box the solver has, which keeps room for the dither
@@ -331,6 +377,7 @@ class ThrusterFaultDetector:
         self._gap_run = [0] * 4
         self._long = None
         self._votes = [("", 0)] * 4
+        self._idle = False
 
     # ----- the tick ----------------------------------------------------------------------------
     def dither(self) -> np.ndarray:
@@ -395,10 +442,14 @@ class ThrusterFaultDetector:
         # The short fit (a failure) and the decisions every fit_every ticks; the long fit (degraded,
         # recovered: decisions that are not urgent) every long_every of those.
         self._tick += 1
-        if self._tick % self.fit_every and self._long is not None:  # no fit this tick
-            return []
-        self._fits += 1
-        if self._long is None or self._fits % self.long_every == 0:
+        if (self._tick % (self.idle_every if self._idle else self.fit_every) and self._long is not None
+                and not (self._idle and any(gap_run))):  # (a row at the limit is never idle)
+            return []  # no fit this tick
+        # _fits counts fit_every's slots (an idle fit stands for those since the last fit).
+        prev = self._fits
+        self._fits += max(1, (self._tick - self._last_fit_tick) // self.fit_every)
+        self._last_fit_tick = self._tick
+        if self._long is None or self._fits // self.long_every > prev // self.long_every:
             G, dof, _ = self._gram(end - n, end)
             self._long = self._solve(G, n, dof, iv)
             self._long_n = n
@@ -422,9 +473,19 @@ class ThrusterFaultDetector:
                        if d and e < st.eta_degraded]
             if suspect:
                 quick = self.quick_fits = self._quick(suspect, kq)
+        change = self.change_fits = _NO_QUICK
+        if self.n_change and n >= self.n_change:
+            # Where the short window reads the axis low, or cannot read it at a saturated command.
+            last = rows[-1]
+            suspect = [i for i, e, (sat, _) in zip(range(4), short_ls[0], self._gap_consts)
+                       if e < st.eta_degraded or (e != e and abs(last[1 + i] - last[9 + i]) >= sat)]
+            if suspect:
+                change = self.change_fits = self._change(suspect, self.n_change, k)
         out: list[FaultDecision] = []
         zf, z, e_degraded = st.z_failed, st.z, st.eta_degraded
-        for axis, (es, ss, el, sl), (eq, sq), fit in zip(range(4), self.short_fits, quick, self.fits):
+        idle = self.idle_every > self.fit_every
+        for axis, (es, ss, el, sl), (eq, sq), (ec, sc), fit in zip(range(4), self.short_fits, quick, change,
+                                                                     self.fits):
             if self.pins[axis] != PIN_AUTO:
                 continue
             fe = fit.eta
@@ -432,15 +493,24 @@ class ThrusterFaultDetector:
             # failure on the short window, neither failed nor degraded on the long one: NaN compares
             # false) and at least one of them finite. Anything else goes through _axis.
             if (self.state[axis] == HEALTHY and self.testable[axis] and not es + zf * ss < e_failed
-                    and not el + z * sl < e_failed and not eq + zf * sq < e_failed
+                    and not el + z * sl < e_failed and not eq + zf * sq < e_failed and not ec + zf * sc < e_failed
                     and not fe + z * fit.se < e_degraded and (fe == fe or es == es)
                     and not self._gap_run[axis]):
                 self._untestable_run[axis] = 0
                 self._lapse[axis] += 1
                 if self._lapse[axis] > self.n_lapse:
                     self._votes[axis] = ("", 0)
+                # Idle: not even in doubt (no short fit below eta_degraded, no vote pending).
+                idle = idle and not (es < e_degraded or el < e_degraded or ec == ec or self._votes[axis][1])
                 continue
+            if self.state[axis] == HEALTHY and fe != fe and es != es and not self._gap_run[axis]:
+                # Nothing to fit on a healthy axis (its command too still to tell): as _axis takes it.
+                self._untestable_run[axis] += 1
+                self._votes[axis] = ("", 0)
+                continue
+            idle = False
             out += self._axis(t, axis)
+        self._idle = idle
         return out
 
     def _gram(self, lo: int, hi: int):
@@ -469,7 +539,14 @@ class ThrusterFaultDetector:
 
             seg, begin = [], lo
             while begin < hi:
-                nxt = bisect.bisect_left(range(begin, hi), segment(begin) + 1, key=segment) + begin
+                # The next segment's first row: bisected on the rows' times (a C-level key), then put
+                # right by the exact rule where the threshold's rounding sits on a row.
+                nxt_seg = segment(begin) + 1
+                nxt = bisect.bisect_left(rows, t_first + (nxt_seg - 1e-9) * trend, begin + 1, hi, key=_TIME)
+                while nxt < hi and segment(nxt) < nxt_seg:
+                    nxt += 1
+                while nxt - 1 > begin and segment(nxt - 1) >= nxt_seg:
+                    nxt -= 1
                 if nxt - begin >= 3:
                     seg.append((begin, nxt))
                 begin = nxt
@@ -555,6 +632,70 @@ class ThrusterFaultDetector:
             out[i] = (e, math.sqrt(s2 * szz) / abs(szu))
         return out
 
+    def _change(self, axes: list[int], m: int, k_max: int) -> list[tuple[float, float]]:
+        """The change test on ``axes`` over the last ``m`` rows: per split (the last k rows after it,
+        CHANGE_MIN_ROWS <= k <= k_max), least squares of a on (u before, u after, 1, t); the split whose
+        eta after reads lowest (eta + z_failed se). (eta, se) per axis, NaN where not fitted.
+
+        From the running sums: with the line (1, t) over the whole window taken out (B^-1, as in
+        _gram), the detrended products of u before, u after and a are each split's few differences of
+        sums; eta before and after are then a 2 x 2 solve."""
+        end = self._end
+        lo = end - m
+        rows = self._rows
+        if rows[-1][0] - rows[lo][0] > 1.5 * self.T * (m - 1):  # a gap in the ticks
+            return _NO_QUICK
+        st = self.settings
+        k_lo, k_hi = CHANGE_MIN_ROWS, min(k_max, m - 4)
+        if k_hi < k_lo:
+            return _NO_QUICK
+        P = self._P
+        W = (P[end] - P[lo]).tolist()
+        c, s_t, s_tt = W[0], W[1], W[2]
+        var = s_tt - s_t * s_t / c
+        if var <= 1e-12:
+            return _NO_QUICK
+        b00, b01, b11 = s_tt / (c * var), -s_t / (c * var), 1.0 / var
+        Pl = P[lo].tolist()
+        splits = [(k, P[end - k].tolist()) for k in range(k_lo, k_hi + 1)]
+        zf, min_x = st.z_failed, st.min_excitation
+        dof = m - 4.0
+        out = [(math.nan, math.nan)] * 4
+        for i in axes:
+            o = 3 + 12 * i
+            su, sa, stu, sta, suu, saa, sua = W[o], W[o + 1], W[o + 3], W[o + 4], W[o + 6], W[o + 7], W[o + 8]
+            wa0, wa1 = b00 * sa + b01 * sta, b01 * sa + b11 * sta  # B^-1 [Sa, Sta]'
+            daa = saa - (sa * wa0 + sta * wa1)
+            need = (min_x * self.limit[i]) ** 2
+            best = (math.inf, math.nan, math.nan)
+            for k, S in splits:
+                # Before the split: rows lo .. end-k-1 (S - Pl); after: the rest (W - before).
+                pu, ptu, puu, pua = S[o] - Pl[o], S[o + 3] - Pl[o + 3], S[o + 6] - Pl[o + 6], S[o + 8] - Pl[o + 8]
+                qu, qtu, quu, qua = su - pu, stu - ptu, suu - puu, sua - pua
+                wp0, wp1 = b00 * pu + b01 * ptu, b01 * pu + b11 * ptu
+                wq0, wq1 = b00 * qu + b01 * qtu, b01 * qu + b11 * qtu
+                d11 = puu - (pu * wp0 + ptu * wp1)
+                d22 = quu - (qu * wq0 + qtu * wq1)
+                d12 = -(pu * wq0 + ptu * wq1)  # u before and u after share no row
+                d1a = pua - (pu * wa0 + ptu * wa1)
+                d2a = qua - (qu * wa0 + qtu * wa1)
+                det = d11 * d22 - d12 * d12
+                # The command after the split must move apart from what the other columns explain (det /
+                # d11: the part of it that is not the command before or a line in time), or eta after is
+                # not told from the disturbance (a constant command in a still sea).
+                if d11 <= 0.0 or det <= need * k * d11:
+                    continue
+                e1 = (d22 * d1a - d12 * d2a) / det
+                e2 = (d11 * d2a - d12 * d1a) / det
+                s2 = max(daa - e1 * d1a - e2 * d2a, 0.0) / dof
+                se = math.sqrt(s2 * d11 / det)
+                v = e2 + zf * se
+                if v < best[0]:
+                    best = (v, e2, se)
+            if best[0] < math.inf:
+                out[i] = (best[1], best[2])
+        return out
+
     def _solve(self, G: list[list[float]], n: int, dof: float, iv: bool):
         """(eta, se, excitation), each a list of 4 floats, from the detrended products ``G`` (see _gram);
         ``iv``: the dither is the instrument on the axes that have one, else the command itself (least
@@ -621,11 +762,16 @@ class ThrusterFaultDetector:
         failed_iv = failed_iv or (faulty and math.isfinite(eta_s) and eta_s + s.z_corroborated * se_s < s.eta_failed)
         eta_q, se_q = self.quick_fits[axis]
         failed_q = math.isfinite(eta_q) and eta_q + s.z_failed * se_q < s.eta_failed and since >= s.quick_window_s
+        eta_c, se_c = self.change_fits[axis]
+        failed_c = (math.isfinite(eta_c) and eta_c + s.z_failed * se_c < s.eta_failed
+                    and since >= self.n_change * self.T - 1e-9)
         if (failed_iv or failed_ls) and since >= s.fail_window_s:  # the short window: a failure
             e, se = (eta_s, se_s) if failed_iv else (eta_ls, se_ls)
             want, eta, why = FAILED, 0.0, (e, se)
         elif failed_q:  # the quick window: a failure's first seconds
             want, eta, why = FAILED, 0.0, (eta_q, se_q)
+        elif failed_c:  # the change test: the disturbance from before the split
+            want, eta, why = FAILED, 0.0, f"change, eta {eta_c:.2f}+-{se_c:.2f}"
         elif gap and since >= s.fail_window_s and self.state[axis] != FAILED:
             # The gap test (a saturated command has no wiggle to fit): with the disturbance within the
             # observer's bound (the largest the design expects), eta is at most (a sgn(u) + bound) / |u|.
@@ -679,6 +825,7 @@ class ThrusterFaultDetector:
             return []
         self.state[axis] = state
         self.eta[axis] = eta
+        self._idle = False
         if not keep:  # a new state: later fits judge only what comes after it
             self._decided_at[axis] = t
             self._eta_acc[axis] = [eta, 1] if state == DEGRADED else [0.0, 0]
