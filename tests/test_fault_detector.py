@@ -536,6 +536,26 @@ def test_the_change_test_gives_no_decision_on_healthy_axes():
     assert _feed(det, np.ones(4), 900.0, t0=900.0, seed=4) == []
 
 
+def test_the_change_test_is_made_on_healthy_axes_only():
+    """A 50 % sway thruster reads below 0.75 on the short window both before its degraded decision (the
+    change test is made: the axis is still healthy) and after it (not made: eta ~0.5 is 0.2 from the
+    failed threshold, and over a flight's fits the lowest of the splits crossed it, seed 19's flight)."""
+    det = _nn1_detector()
+    assert _feed(det, np.ones(4), 60.0, seed=5) == []
+    eta = np.ones(4)
+    eta[1] = 0.5
+    before = after = 0
+    for k in range(240):
+        state = det.state[1]
+        _feed(det, eta, 1.0, t0=60.0 + k, seed=100 + k, u_scale=1.0)
+        if det.short_fits[1][2] < 0.75:  # the short window's least squares reads it low
+            made = not math.isnan(det.change_fits[1][0])
+            before += made and state == HEALTHY
+            after += made and state == DEGRADED
+    assert DEGRADED in det.state or FAILED in det.state
+    assert before > 0 and after == 0, (before, after)
+
+
 def test_fitting_less_often_while_healthy_decides_as_fitting_every_tick_within_the_idle_ticks():
     """NN-1 fitting every third tick while every axis reads healthy (config/faults.toml) against every
     tick, on the flight of the change test's: under half the fits while healthy, and the same decisions

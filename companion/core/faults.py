@@ -49,8 +49,8 @@ to tick while the disturbance and the model's error change slower, so differenci
 instrument and drops most of the residual; a failure's first seconds fill that window while the short
 one still blends them with the healthy seconds before (NN-2: found after 3.5-4.25 s instead of 7.25-9.5).
 
-Where the short window reads an axis below ``eta_degraded`` (or cannot read it, its command at the
-limit), the change test (``change_window_s``, 0: not) fits the last ``change_window_s`` as
+Where the short window reads a healthy axis below ``eta_degraded`` (or cannot read it, its command at
+the limit), the change test (``change_window_s``, 0: not) fits the last ``change_window_s`` as
 a = eta_pre u_pre + eta_post u_post + c0 + c1 t, the command split at each of the short window's rows
 (u_pre the command before the split and 0 after, u_post the rest): the disturbance is one line through
 both, so the rows before the split pin it and those after tell eta_post even from a command held at
@@ -475,10 +475,13 @@ class ThrusterFaultDetector:
                 quick = self.quick_fits = self._quick(suspect, kq)
         change = self.change_fits = _NO_QUICK
         if self.n_change and n >= self.n_change:
-            # Where the short window reads the axis low, or cannot read it at a saturated command.
+            # On a healthy axis (a degraded one is 0.2 from the failed threshold, not 0.7: over a flight's
+            # fits the lowest of the splits would cross it; its failure is the short window's, at
+            # z_corroborated) where the short window reads it low, or cannot read it at a saturated command.
             last = rows[-1]
-            suspect = [i for i, e, (sat, _) in zip(range(4), short_ls[0], self._gap_consts)
-                       if e < st.eta_degraded or (e != e and abs(last[1 + i] - last[9 + i]) >= sat)]
+            suspect = [i for i, e, (sat, _), state in zip(range(4), short_ls[0], self._gap_consts, self.state)
+                       if state == HEALTHY
+                       and (e < st.eta_degraded or (e != e and abs(last[1 + i] - last[9 + i]) >= sat))]
             if suspect:
                 change = self.change_fits = self._change(suspect, self.n_change, k)
         out: list[FaultDecision] = []
