@@ -17,7 +17,7 @@ from __future__ import annotations
 import pytest
 
 from tests import ardusub_rig
-from tests.ardusub_survey import cut_mission, fly_ardusub, fly_ours, loop_delay_ms
+from tests.ardusub_survey import cut_mission, fly_ardusub, fly_ours, loop_delay_ms, thrust_lag_ms
 
 #: The issue's target, against our SITL with ArduSub's loop delay: measured 1.8-2.1x (docs/own-vehicle.md).
 RATIO_TARGET = 3.0
@@ -37,6 +37,12 @@ def test_survey_against_ardusub_within_a_few_times_of_our_sitl(tmp_path):
     assert theirs["velocity_ticks"] == 0, (theirs["velocity_ticks"], theirs["max_velocity_excess"])
     delay = loop_delay_ms(tmp_path / "ardusub" / "companion.tlog")
     assert 0.0 < delay["median_ms"] < 100.0 and delay["ticks"] >= 60, delay
+    # The heave answers the command when it leaves the companion (0 and 5 ms on two flights,
+    # docs/own-vehicle.md): what fly_ours models with the delay above. A lag of its own (a command
+    # resent a sample late, a clock tie off) would show here, and make the delayed flight the wrong twin.
+    lag = thrust_lag_ms(tmp_path / "ardusub" / "companion.tlog")
+    assert -10.0 <= lag["lag_ms"] <= 25.0 and lag["intervals"] >= 100, lag
+    assert lag["rms_mm_s"] < min(lag["rms_at_minus_20_plus_20_mm_s"]), lag
     ours = fly_ours(tmp_path / "ours", mission, timeout=120.0)
     delayed = fly_ours(tmp_path / "ours-delayed", mission, timeout=120.0, delay_ms=delay["median_ms"])
     for run in (ours, delayed):
