@@ -87,6 +87,15 @@ def test_the_vehicle_files_mixer_is_the_sitls_and_the_others_keep_their_tables(s
     assert meta["vehicle"]["fingerprint"] == sub.fingerprint()
 
 
+def test_a_motor_output_on_the_deadzones_edge_is_in_it_as_ardusubs_pwm_has_it(mixer):
+    """Found by Hypothesis in CI: outputs of 28 - 84 + 31 = -25 us summed to -0.0625000000001 in binary,
+    just outside the deadzone (0.2 N of thrust), where ArduSub's integer PWM has 1475 us: in it."""
+    chans = thrust.to_rc_channels(np.array([-1.0, -0.2109375, 0.9296875, 0.078125]))
+    sent = thrust.from_rc_channels(chans, np.zeros(4))
+    assert mixer.outputs(sent)[0] * 400.0 == -25.0
+    np.testing.assert_allclose(mixer.force(sent), ardusub_oracle(chans), atol=1e-9)
+
+
 @settings(max_examples=300, deadline=None)
 @given(demands)
 def test_forward_is_ardusub_and_its_sitl(mixer, n):

@@ -59,6 +59,8 @@ FRAMES = ("vectored",)
 #: LM iterations at most per solve, and the weighted squared residual at which it stops.
 MAX_ITERATIONS = 40
 TOLERANCE = 1e-18
+#: Microseconds of PWM per unit of a motor's output (1500 +- 400 us: ArduSub's motors).
+PWM_PER_UNIT = 400.0
 
 
 class MixerError(ValueError):
@@ -154,10 +156,17 @@ class Mixer:
 
     # ----- forward ------------------------------------------------------------------------------
     def outputs(self, n: np.ndarray) -> np.ndarray:
-        """Pilot inputs (n_x, n_y, n_z down, n_n) -> each motor's output in [-1, 1] (ArduSub's mixer)."""
+        """Pilot inputs (n_x, n_y, n_z down, n_n) -> each motor's output in [-1, 1] (ArduSub's mixer).
+        ArduSub's inputs come in whole microseconds of PWM (RC channels; MANUAL_CONTROL is made into
+        them), so its outputs are whole microseconds too, 1500 + 400 o as an integer; where the sum in
+        binary lands a hair off one (28 - 84 + 31 = -25 us as -0.0625000000001, just outside the
+        deadzone: 0.2 N where ArduSub has none) it is put on it."""
         n = np.asarray(n, dtype=float)
         n = np.clip(np.where(np.isfinite(n), n, 0.0), -1.0, 1.0)
-        return np.clip(self._columns(n) @ np.ones(4), -1.0, 1.0)
+        o = np.clip(self._columns(n) @ np.ones(4), -1.0, 1.0)
+        us = PWM_PER_UNIT * o
+        whole = np.round(us)
+        return np.where(np.abs(us - whole) < 1e-9 * PWM_PER_UNIT, whole / PWM_PER_UNIT, o)
 
     def _columns(self, n: np.ndarray) -> np.ndarray:
         """(motors, 4): each motor's output split by axis, the forward input limited by the coupling."""
