@@ -166,6 +166,18 @@ def test_a_thruster_pinned_healthy_overrides_the_esc_reports_too():
     assert ap.failed_axes == {1}
 
 
+def _sway_failure_at_40(model: str, settings) -> tuple[float, list]:
+    """The first phase with the sway thruster failed at 40 s, no ESC reports, the detector on with
+    ``settings``: the mission completed and sway's failure the first decision; (its seconds after the
+    failure, all decisions)."""
+    s, _ = simulate(model, "disturbed", "paper", phases=1, seed=SEED, faults=(parse_fault("Y:failed@40"),),
+                    fault_reports=False, detector=settings)
+    decisions = s["thruster_faults"]["decisions"]
+    assert [(d["axis"], d["state"]) for d in decisions][:1] == [("Y", FAILED)], decisions
+    assert s["completed"]
+    return decisions[0]["t"] - 40.0, decisions
+
+
 def test_the_quick_window_finds_nn2s_sway_failure_sooner_in_closed_loop(tmp_path):
     """NN-2's shipped detector (config/faults.toml: the 3 s window of differenced rows) against the same
     settings without it: a sway failure at 40 s is found within the 8 s window's length, and sooner
@@ -174,12 +186,8 @@ def test_the_quick_window_finds_nn2s_sway_failure_sooner_in_closed_loop(tmp_path
     assert shipped.quick_window_s > 0.0
     found = {}
     for name, settings in (("shipped", True), ("without", dataclasses.replace(shipped, quick_window_s=0.0))):
-        s, _ = simulate("nn2", "disturbed", "paper", phases=1, seed=SEED, faults=(parse_fault("Y:failed@40"),),
-                        fault_reports=False, detector=settings)
-        decisions = s["thruster_faults"]["decisions"]
-        assert [(d["axis"], d["state"]) for d in decisions] == [("Y", FAILED)], decisions
-        assert s["completed"]
-        found[name] = decisions[0]["t"] - 40.0
+        found[name], decisions = _sway_failure_at_40("nn2", settings)
+        assert len(decisions) == 1, decisions
     assert found["shipped"] <= shipped.fail_window_s
     assert found["shipped"] <= found["without"] - 1.0, found
 
@@ -192,11 +200,6 @@ def test_the_change_test_finds_nn1s_sway_failure_sooner_in_closed_loop():
     assert shipped.change_window_s > 0.0
     found = {}
     for name, settings in (("shipped", True), ("without", dataclasses.replace(shipped, change_window_s=0.0))):
-        s, _ = simulate("nn1", "disturbed", "paper", phases=1, seed=SEED, faults=(parse_fault("Y:failed@40"),),
-                        fault_reports=False, detector=settings)
-        decisions = s["thruster_faults"]["decisions"]
-        assert [(d["axis"], d["state"]) for d in decisions][:1] == [("Y", FAILED)], decisions
-        assert s["completed"]
-        found[name] = decisions[0]["t"] - 40.0
+        found[name], _ = _sway_failure_at_40("nn1", settings)
     assert found["shipped"] <= found["without"] - 1.0, found
     assert found["shipped"] <= shipped.fail_window_s, found
